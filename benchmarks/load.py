@@ -40,20 +40,35 @@ SPS = 50
 
 
 # -- the server side (runs in the subprocess) ---------------------------------------------------
-def _controller():
+def _controller(inference: str = "thread", torch_threads: int = 1):
+    """The shipped controller (in a worker process for ``inference="process"``), else random init."""
     import torch
-    from ida_study.control import Controller, load_controller
-    from ida_study.diffusion import DiffusionCopilot
-    from ida_study.expert import Expert
+    from ida_study.control import load_controller
+    from ida_study.inference import ProcessController
 
     try:
+        if inference == "process":
+            return ProcessController(load_controller, torch_threads=torch_threads).start(), "shipped weights"
         return load_controller(), "shipped weights"
     except FileNotFoundError:
         torch.manual_seed(0)
-        return Controller(Expert([256, 256]), DiffusionCopilot()), "random-init networks of the shipped architecture"
+        source = "random-init networks of the shipped architecture"
+        if inference == "process":
+            return ProcessController(_random_controller, torch_threads=torch_threads).start(), source
+        return _random_controller(), source
 
 
-def serve(db: str, port: int, sps: int, torch_threads: int) -> None:
+def _random_controller():
+    import torch
+    from ida_study.control import Controller
+    from ida_study.diffusion import DiffusionCopilot
+    from ida_study.expert import Expert
+
+    torch.manual_seed(0)
+    return Controller(Expert([256, 256]), DiffusionCopilot())
+
+
+def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> None:
     """The benchmark server: the real app, every participant in an endless IDA block."""
     import uvicorn
     from fastapi import FastAPI
@@ -71,19 +86,30 @@ def serve(db: str, port: int, sps: int, torch_threads: int) -> None:
         def finish_block(self, session, participant):  # never reached: the block is endless
             raise AssertionError("benchmark blocks do not end")
 
-    controller, source = _controller()
-    app: FastAPI = create_app(Settings(db=db, torch_threads=torch_threads), controller=controller, blocks=Blocks(), study=False, outcome_s=0.0)
+    controller, source = _controller(inference, torch_threads)
+    app: FastAPI = create_app(Settings(db=db, torch_threads=torch_threads, inference=inference), controller=controller,
+                              blocks=Blocks(), study=False, outcome_s=0.0)
+    worker = getattr(controller, "pid", None)
 
     @app.get("/bench/stats")
     def stats(reset: bool = False) -> dict:
         hub = app.state.hub
-        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "controller": source,
+        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "worker_cpu_s": _cpu_of(worker),
+               "controller": source,
                "sessions": len(hub.clients), "rows_written": hub.writer.rows_written, "writer_errors": hub.writer.errors}
         if reset:
             hub.stats.reset()
         return out
 
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", **UVICORN_WS_OPTIONS)
+
+
+def _cpu_of(pid: int | None) -> float:
+    """User + system CPU seconds of process ``pid`` so far (0 for None)."""
+    if pid is None:
+        return 0.0
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- the client side ------------------------------------------------------------------------------
@@ -235,14 +261,14 @@ async def _measure(base: str, ws_base: str, tokens: list[str], seconds: float, e
             "load_avg_1min": os.getloadavg()[0]}
 
 
-def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int) -> dict:
+def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str) -> dict:
     with tempfile.TemporaryDirectory(prefix="ida-load-") as tmp:
         db = f"sqlite:///{Path(tmp) / 'load.db'}"
         tokens = _participants(db, n)
         port = _free_port()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen([sys.executable, __file__, "--serve", "--db", db, "--port", str(port), "--sps", str(sps),
-                                 "--torch-threads", str(torch_threads)], env=env)
+                                 "--torch-threads", str(torch_threads), "--inference", inference], env=env)
         try:
             base = f"http://127.0.0.1:{port}"
             _wait_up(base, proc)
@@ -274,6 +300,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=30.0, help="measurement window per run")
     ap.add_argument("--sps", type=int, default=SPS, help="steps per second of every session")
     ap.add_argument("--torch-threads", type=int, default=1, help="server's torch threads (IDA_STUDY_TORCH_THREADS)")
+    ap.add_argument("--inference", nargs="+", choices=["process", "thread"], default=["process"],
+                    help="where the server runs inference (IDA_STUDY_INFERENCE; one run per value and --n)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
     ap.add_argument("--tick-profile", action="store_true",
                     help="instead: CPU per tick of the hub's computation for each --n, in-process (no sockets)")
@@ -285,7 +313,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     if args.serve:
-        serve(args.db, args.port, args.sps, args.torch_threads)
+        serve(args.db, args.port, args.sps, args.torch_threads, args.inference[0])
         return 0
     if any(not 1 <= n <= 500 for n in args.n) or not 1 <= args.seconds <= 600:
         ap.error("--n must be within 1..500 and --seconds within 1..600")
@@ -297,13 +325,15 @@ def main() -> int:
     controller, source = _controller()
     env_step = bare_env_step_s()
     rows = []
-    for n in args.n:
-        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads)
+    for inference, n in [(i, n) for i in args.inference for n in args.n]:
+        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference)
         s0, s1 = r["start"], r["end"]
         steps = s1["session_steps"]
-        cpu = s1["cpu_s"] - s0["cpu_s"]
+        worker_cpu = s1["worker_cpu_s"] - s0["worker_cpu_s"]
+        cpu = s1["cpu_s"] - s0["cpu_s"] + worker_cpu
         rates = np.array(r["rates"])
         row = {
+            "inference": inference,
             "n": n,
             "rate_median": float(np.median(rates)),
             "rate_min": float(rates.min()),
@@ -316,7 +346,8 @@ def main() -> int:
             "skipped_steps": s1["skipped_steps"],
             "cpu_per_step_us": 1e6 * cpu / steps if steps else None,
             "cpu_ratio": (cpu / steps) / env_step if steps else None,
-            "server_cpu_cores": cpu / r["elapsed"],
+            "server_cpu_cores": (cpu - worker_cpu) / r["elapsed"],
+            "worker_cpu_cores": worker_cpu / r["elapsed"],
             "bots_cpu_cores": r["bots_cpu_cores"],
             "input_latency_ms_p50": r["input_latency_ms_p50"],
             "input_latency_ms_p99": r["input_latency_ms_p99"],
@@ -362,25 +393,29 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         f"surrogate pilot bot on a real websocket, every step written to SQLite. Window: {args.seconds:g} s "
         f"per row after all sessions run. Bare env step: {meta['bare_env_step_us']:.1f} µs CPU.",
         "",
-        "| sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms | p99 lateness ms "
-        "| mean batch | input → frame ms p50 / p99 | server CPU / session-step | ratio to bare env step "
-        "| CPU cores: server / bots | load avg |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| inference | sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms "
+        "| p99 lateness ms | mean batch | input → frame ms p50 / p99 | server CPU / session-step "
+        "| ratio to bare env step | CPU cores: server / inference worker / bots | load avg |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} | {100 * (r['late_fraction'] or 0):.2f} % "
+            f"| {r['inference']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} | {100 * (r['late_fraction'] or 0):.2f} % "
             f"({r['ticks']} ticks) | {r['tick_ms_p50']:.2f} / {r['tick_ms_p99']:.2f} | {r['lateness_ms_p99']:.2f} "
             f"| {r['batch_mean']:.1f} | {r['input_latency_ms_p50']:.1f} / {r['input_latency_ms_p99']:.1f} "
             f"| {r['cpu_per_step_us']:.0f} µs | {r['cpu_ratio']:.1f}× "
-            f"| {r['server_cpu_cores']:.2f} / {r['bots_cpu_cores']:.2f} | {r['load_avg_1min']:.1f} |"
+            f"| {r['server_cpu_cores']:.2f} / {r['worker_cpu_cores']:.2f} / {r['bots_cpu_cores']:.2f} "
+            f"| {r['load_avg_1min']:.1f} |"
         )
     lines += [
         "",
         "Late tick: started more than half a period (10 ms at 50 steps/s) after it was due. Tick time: "
         "from the start of a tick to its frames being queued (one batched `Controller.decide` for all "
-        "sessions, the env steps, the step rows handed to the writer thread). Server CPU covers every "
-        "thread of the server process (event loop, websockets, inference, SQLite writer); input → frame: "
+        "sessions, the env steps, the step rows handed to the writer thread). Inference: `process` runs "
+        "the batched decision in a worker process (`IDA_STUDY_INFERENCE=process`, the default of `ida-study "
+        "serve`), `thread` on the tick's worker thread inside the server process. Server CPU per "
+        "session-step covers every thread of the server process (event loop, websockets, env steps, "
+        "SQLite writer) plus the inference worker; the cores column splits it. Input → frame: "
         "from a bot sending an input to it receiving the first frame that applied it (over the whole run, "
         "loopback, so this is the server's share of a participant's input lag); bots CPU is the "
         "benchmark process running all bots. Load avg: the machine's 1-minute load average at the end of "

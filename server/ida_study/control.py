@@ -34,6 +34,11 @@ class Decision:
     advantage: np.ndarray  # (B,) IA advantage in [-1, 1]; NaN outside IDA mode
 
 
+def torch_seed(rng: np.random.Generator) -> int:
+    """The seed of one decision's torch generator, drawn from the caller's numpy generator."""
+    return int(rng.integers(2**62))
+
+
 class Controller:
     def __init__(self, expert: Expert, copilot: Copilot, default_goals: np.ndarray = PAD_POSITIONS) -> None:
         self.expert = expert
@@ -51,7 +56,11 @@ class Controller:
         gammas: Sequence[float] | np.ndarray,
         goals: Sequence[np.ndarray] | None = None,
         rng: np.random.Generator | None = None,
+        *,
+        seed: int | None = None,
     ) -> Decision:
+        """One batched decision. Randomness (the copilot's diffusion noise) comes from ``rng``, or
+        from ``seed`` directly (the seed `torch_seed(rng)` would draw), or torch's global state."""
         obs = np.asarray(obs, dtype=np.float32)
         a_p = np.clip(np.asarray(pilot_actions, dtype=np.float32), -1.0, 1.0)
         b = obs.shape[0]
@@ -60,9 +69,9 @@ class Controller:
         if unknown:
             raise ValueError(f"unknown control mode(s) {sorted(unknown)}; expected one of {MODES}")
         gam = np.broadcast_to(np.asarray(gammas, dtype=np.float64), (b,))
-        gen = None
-        if rng is not None:
-            gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        if seed is None and rng is not None:
+            seed = torch_seed(rng)
+        gen = None if seed is None else torch.Generator().manual_seed(seed)
 
         copilot = np.full((b, 2), np.nan, dtype=np.float32)
         intervened = np.zeros(b, dtype=bool)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -25,5 +26,9 @@ class Settings(BaseSettings):
     reconnect_grace_s: float = 120.0
     # Participants not seen for this long stop counting as active for balanced assignment.
     stale_after_s: float = 1800.0
-    # Torch threads for copilot/IA inference in the tick loop.
+    # Torch threads for copilot/IA inference (in the inference worker, or the server with "thread").
     torch_threads: int = 1
+    # Where copilot/IA inference runs: "process", a worker process of its own (the default: it keeps
+    # the server's interpreter free for sockets, physics and the database; docs/results/load.md), or
+    # "thread", inside the server process (one process to debug; fine for a handful of sessions).
+    inference: Literal["process", "thread"] = "process"

@@ -20,6 +20,7 @@ from ida_study.app.game.hub import BlockSource, GameHub
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.routes import game
 from ida_study.control import Controller
+from ida_study.inference import ProcessController, open_controller
 
 log = logging.getLogger("ida_study.app")
 
@@ -29,12 +30,12 @@ log = logging.getLogger("ida_study.app")
 UVICORN_WS_OPTIONS = {"ws_max_size": 1 << 16, "ws_per_message_deflate": False}
 
 
-def load_game_controller(settings: Settings) -> Controller | None:
-    """The shipped (or configured) controller, or None when its weights are missing."""
-    from ida_study.control import load_controller
-
+def load_game_controller(settings: Settings) -> Controller | ProcessController | None:
+    """The configured controller (``settings.inference``: a worker process or in-process), or None
+    when its weights are missing."""
     try:
-        return load_controller(settings.weights_dir)
+        return open_controller(settings.weights_dir, inference=settings.inference,
+                               torch_threads=settings.torch_threads)
     except FileNotFoundError as exc:
         log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
         return None
@@ -50,7 +51,8 @@ def create_app(
 ) -> FastAPI:
     """The app for ``settings`` (defaults from the environment).
 
-    ``controller``: a `Controller` (default: loaded from ``settings.weights_dir`` at start).
+    ``controller``: a `Controller` or `ProcessController`, owned by the caller (default: opened from
+    ``settings.weights_dir`` at start as ``settings.inference`` says, and closed at shutdown).
     ``blocks``: which block a participant plays (default: the participant journey).
     ``study``: mount the participant/admin routes on the protocol (False: the game alone, for tests
     and benchmarks that make their own participants). ``outcome_s``: outcome display between episodes.
@@ -63,7 +65,8 @@ def create_app(
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.torch_threads)  # inference runs in the tick; leave cores to I/O
         writer = GameWriter(engine).start()
-        ctrl = controller if controller is not None else load_game_controller(settings)
+        owned = controller is None
+        ctrl = load_game_controller(settings) if owned else controller
         hub = GameHub(writer, ctrl, blocks, outcome_s=outcome_s)
         app.state.hub = hub
         hub.start()
@@ -73,6 +76,8 @@ def create_app(
             await hub.stop()
             writer.stop()
             engine.dispose()
+            if owned and isinstance(ctrl, ProcessController):
+                ctrl.close()
 
     app = FastAPI(title="IDA Study", lifespan=lifespan)
     app.state.settings = settings

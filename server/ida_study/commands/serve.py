@@ -14,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run the study server",
         description="Serve a study: participant links, the game, the admin dashboard. Every flag can also "
         "be set by environment variable (IDA_STUDY_PROTOCOL, IDA_STUDY_DB, IDA_STUDY_HOST, IDA_STUDY_PORT, "
-        "IDA_STUDY_WEIGHTS_DIR, IDA_STUDY_ADMIN_TOKEN).",
+        "IDA_STUDY_WEIGHTS_DIR, IDA_STUDY_ADMIN_TOKEN; IDA_STUDY_INFERENCE=thread runs inference in the server process).",
     )
     p.add_argument("--protocol", type=Path, help="study protocol YAML (default: study_protocols/paper_study.yaml)")
     p.add_argument("--db", help="SQLAlchemy database URL (default: sqlite:///ida_study.db in the working directory)")
@@ -27,8 +27,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Check the protocol and weights, print the links, then serve until interrupted."""
-    import uvicorn
-
     from ida_study.app.config import Settings
     from ida_study.study.protocol import ProtocolError, load_protocol
 
@@ -40,18 +38,28 @@ def run(args: argparse.Namespace) -> int:
     except (ProtocolError, OSError) as exc:
         print(f"ida-study serve: cannot use the protocol: {exc}", file=sys.stderr)
         return 2
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     controller = None
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
-        from ida_study.control import load_controller
+        from ida_study.inference import open_controller
 
         try:
-            controller = load_controller(settings.weights_dir)
+            controller = open_controller(settings.weights_dir, inference=settings.inference,
+                                         torch_threads=settings.torch_threads)
         except FileNotFoundError as exc:
             print(f"ida-study serve: the protocol has {'/'.join(assisted)} conditions but {exc}", file=sys.stderr)
             return 2
+    try:
+        return _serve(args, settings, controller)
+    finally:
+        if hasattr(controller, "close"):
+            controller.close()
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+def _serve(args: argparse.Namespace, settings, controller) -> int:
+    import uvicorn
+
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
     from ida_study.study.setup import startup_message
 
@@ -62,7 +70,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
     print(f"database: {settings.db}", flush=True)
-    print(f"game: {f'controller from {settings.weights_dir}' if controller is not None else 'pilot-only protocol, no controller'}; "
+    where = "a worker process" if settings.inference == "process" else "the server process"
+    print(f"game: {f'controller from {settings.weights_dir}, inference in {where}' if controller is not None else 'pilot-only protocol, no controller'}; "
           "press Ctrl+C to stop (open episodes are stored as aborted)", flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, **UVICORN_WS_OPTIONS)
     return 0
