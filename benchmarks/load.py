@@ -40,22 +40,14 @@ SPS = 50
 
 
 # -- the server side (runs in the subprocess) ---------------------------------------------------
-def _controller(inference: str = "thread", torch_threads: int = 1):
-    """The shipped controller (in a worker process for ``inference="process"``), else random init."""
-    import torch
-    from ida_study.control import load_controller
-    from ida_study.inference import ProcessController
-
+def _controller():
+    """The shipped controller, else the same networks at random init; and which it is."""
     try:
-        if inference == "process":
-            return ProcessController(load_controller, torch_threads=torch_threads).start(), "shipped weights"
+        from ida_study.control import load_controller
+
         return load_controller(), "shipped weights"
     except FileNotFoundError:
-        torch.manual_seed(0)
-        source = "random-init networks of the shipped architecture"
-        if inference == "process":
-            return ProcessController(_random_controller, torch_threads=torch_threads).start(), source
-        return _random_controller(), source
+        return _random_controller(), "random-init networks of the shipped architecture"
 
 
 def _random_controller():
@@ -66,6 +58,27 @@ def _random_controller():
 
     torch.manual_seed(0)
     return Controller(Expert([256, 256]), DiffusionCopilot())
+
+
+def _random_simulator():
+    from ida_study.app.game.sim import Simulator
+
+    return Simulator(_random_controller())
+
+
+def _simulation(inference: str, torch_threads: int):
+    """The server's simulation as `ida-study serve` runs it (a worker process or a thread)."""
+    from ida_study.app.game.sim import SimulatorProcess, ThreadSimulator, open_simulator_process
+    from ida_study.inference import WorkerProcess
+
+    if inference == "thread":
+        controller, source = _controller()
+        return ThreadSimulator(controller), source
+    try:
+        return open_simulator_process(torch_threads=torch_threads), "shipped weights"
+    except FileNotFoundError:
+        worker = WorkerProcess(_random_simulator, torch_threads=torch_threads).start()
+        return SimulatorProcess(worker, True), "random-init networks of the shipped architecture"
 
 
 def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> None:
@@ -86,15 +99,14 @@ def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> N
         def finish_block(self, session, participant):  # never reached: the block is endless
             raise AssertionError("benchmark blocks do not end")
 
-    controller, source = _controller(inference, torch_threads)
-    app: FastAPI = create_app(Settings(db=db, torch_threads=torch_threads, inference=inference), controller=controller,
+    sim, source = _simulation(inference, torch_threads)
+    app: FastAPI = create_app(Settings(db=db, torch_threads=torch_threads, inference=inference), controller=sim,
                               blocks=Blocks(), study=False, outcome_s=0.0)
-    worker = getattr(controller, "pid", None)
 
     @app.get("/bench/stats")
     def stats(reset: bool = False) -> dict:
         hub = app.state.hub
-        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "worker_cpu_s": _cpu_of(worker),
+        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "worker_cpu_s": _cpu_of(getattr(sim, "pid", None)),
                "controller": source,
                "sessions": len(hub.clients), "rows_written": hub.writer.rows_written, "writer_errors": hub.writer.errors}
         if reset:
@@ -135,48 +147,28 @@ def bare_env_step_s(n: int = 5000) -> float:
 
 
 def tick_profile(n: int, ticks: int = 200) -> dict:
-    """CPU per tick of the hub's computation for ``n`` IDA sessions, in this process (no sockets)."""
-    from ida_study.app.game.hub import GameHub
+    """CPU per tick of the simulator's work for ``n`` IDA sessions, in this process (no sockets)."""
     from ida_study.app.game.session import GameSession
+    from ida_study.app.game.sim import Simulator, TickRequest
     from ida_study.study.blockspec import BlockSpec
 
-    class NoWriter:  # the writer's cost is measured by the full benchmark, not here
-        def submit(self, *args) -> None: ...
-        def add_steps(self, rows) -> None: ...
-
     controller, source = _controller()
-    hub = GameHub(NoWriter(), controller, None)
+    sim = Simulator(controller)
     spec = BlockSpec(participant_id=0, kind="test", block_index=0, condition_id="ida", label="C", mode="ida",
                      n_episodes=100_000, step_limit=1000, countdown_s=0.0)
-    frames: list[dict] = []
-    sessions = [GameSession(i, replace(spec, participant_id=i, seed=i * 1000), 1, 0, NoWriter(), frames.append,
-                            lambda job: None, outcome_s=0.0) for i in range(n)]
-    for s in sessions:
-        s.start_episode(0.0)
-        s.begin_playing(0.0)
-    decide_s = 0.0
-    original = controller.decide
-
-    def timed_decide(*args, **kwargs):
-        nonlocal decide_s
+    sessions = [GameSession(i, replace(spec, participant_id=i, seed=i * 1000), 1, 0, None, None, None)
+                for i in range(n)]
+    sim.handle(TickRequest(resets=[s.reset_in() for s in sessions]))
+    decide_s = total_s = 0.0
+    for k in range(ticks):
         t = time.process_time()
-        try:
-            return original(*args, **kwargs)
-        finally:
-            decide_s += time.process_time() - t
-
-    controller.decide = timed_decide
-    total_s = 0.0
-    for _ in range(ticks):
-        t = time.process_time()
-        results = hub._compute(sessions)
+        reply = sim.handle(TickRequest(steps=[s.step_in()[0] for s in sessions], seed=k))
         total_s += time.process_time() - t
-        for s, r in zip(sessions, results, strict=True):
-            if r.outcome is not None:
-                s.start_episode(0.0)
-                s.begin_playing(0.0)
-        frames.clear()
-    return {"sessions": n, "ticks": ticks, "controller": source, "worker_ms_per_tick": 1e3 * total_s / ticks,
+        decide_s += reply.decide_s
+        ended = [s for s, out in zip(sessions, reply.steps, strict=True) if out.outcome is not None]
+        if ended:
+            sim.handle(TickRequest(resets=[s.reset_in() for s in ended]))
+    return {"sessions": n, "ticks": ticks, "controller": source, "simulator_ms_per_tick": 1e3 * total_s / ticks,
             "decide_ms_per_tick": 1e3 * decide_s / ticks,
             "steps_and_frames_ms_per_tick": 1e3 * (total_s - decide_s) / ticks}
 
@@ -187,8 +179,10 @@ def _other_busy_processes(min_cpu: float = 20.0) -> list[str]:
     busy = []
     for line in out.splitlines()[1:]:
         pid, cpu, *args = line.split(None, 2)
-        if int(pid) != os.getpid() and float(cpu) >= min_cpu and "benchmarks/load.py" not in " ".join(args):
-            busy.append(f"{float(cpu):.0f}% {' '.join(args)[:90]}")
+        cmd = " ".join(args)
+        if (int(pid) != os.getpid() and float(cpu) >= min_cpu and "benchmarks/load.py" not in cmd
+                and "multiprocessing.spawn" not in cmd):  # the benchmark server's own worker
+            busy.append(f"{float(cpu):.0f}% {cmd[:90]}")
     return busy
 
 
@@ -301,7 +295,8 @@ def main() -> int:
     ap.add_argument("--sps", type=int, default=SPS, help="steps per second of every session")
     ap.add_argument("--torch-threads", type=int, default=1, help="server's torch threads (IDA_STUDY_TORCH_THREADS)")
     ap.add_argument("--inference", nargs="+", choices=["process", "thread"], default=["process"],
-                    help="where the server runs inference (IDA_STUDY_INFERENCE; one run per value and --n)")
+                    help="where the server runs the simulator: envs and inference (IDA_STUDY_INFERENCE; one "
+                    "run per value and --n)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
     ap.add_argument("--tick-profile", action="store_true",
                     help="instead: CPU per tick of the hub's computation for each --n, in-process (no sockets)")
@@ -322,7 +317,7 @@ def main() -> int:
             print(json.dumps(tick_profile(n)), flush=True)
         return 0
 
-    controller, source = _controller()
+    controller, source = _controller()  # the bots' expert (their surrogate pilots use its actor)
     env_step = bare_env_step_s()
     rows = []
     for inference, n in [(i, n) for i in args.inference for n in args.n]:

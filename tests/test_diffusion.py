@@ -47,3 +47,17 @@ def test_partial_diffusion_moves_a_noised_action_towards_the_data():
     before = np.linalg.norm(noisy - target, axis=1).mean()
     after = np.linalg.norm(out - target, axis=1).mean()
     assert after < 0.5 * before
+
+
+@pytest.mark.parametrize("k", [1, 2, 10, 50])
+def test_the_uniform_k_fast_path_gives_the_general_paths_results_exactly(k):
+    """One γ for the whole batch takes `_diffuse_uniform`; it must be the same computation."""
+    copilot = DiffusionCopilot()  # random weights: the arithmetic is what is compared
+    rng = np.random.default_rng(k)
+    state = torch.as_tensor(rng.normal(size=(7, 8)).astype(np.float32))
+    action = torch.as_tensor(rng.uniform(-1, 1, (7, 2)).astype(np.float32))
+    ks = torch.full((7,), k, dtype=torch.long)
+    fast = copilot.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(5))
+    copilot.uniform_fast_path = False
+    general = copilot.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(5))
+    assert torch.equal(fast, general)

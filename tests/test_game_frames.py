@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
-import numpy as np
 import pytest
 from game_support import spec
 from ida_study.app.game.messages import PilotInput
 from ida_study.app.game.session import GameSession
+from ida_study.app.game.sim import Simulator, TickRequest
 
 
 class _NoWriter:
@@ -21,13 +21,17 @@ def test_frame_json_describes_the_env_state(show):
     sent: list[dict] = []
     s = GameSession(1, replace(spec("pilot", show_interventions=show), step_limit=300, steps_per_second=50), 1, 0,
                     _NoWriter(), sent.append, lambda job: None)
-    s.start_episode(0.0)
+    sim = Simulator(None)  # pilot mode needs no controller
+    s.start_episode()
+    s.on_reset(sim.handle(TickRequest(resets=[s.reset_in()])).resets[0], 0.0)
     assert sent[0]["type"] == "episode" and sent[1]["t"] == 0 and sent[1]["seq"] == -1
-    nan = np.array([np.nan, np.nan], dtype=np.float32)
-    res = s.step(np.array([0.6, -0.8], dtype=np.float32), nan, True, float("nan"), 0.0, PilotInput(4, 1.0, 0.6, -0.8))
+    s.set_input(PilotInput(4, 1.0, 0.6, -0.8))
+    reply = sim.handle(TickRequest(steps=[s.step_in()[0]]))
+    res = s.on_step(reply.steps[0])
     frame = json.loads(res.frame_json)
     assert frame == res.frame
-    lander, legs = s.env.lander, s.env.legs
+    env = sim.sessions[s.key].env
+    lander, legs = env.lander, env.legs
     assert frame["type"] == "frame" and frame["t"] == 1 and frame["seq"] == 4
     assert frame["lander"] == pytest.approx([lander.position.x, lander.position.y, lander.angle], abs=1e-4)
     for got, leg in zip(frame["legs"], legs, strict=True):
@@ -35,6 +39,6 @@ def test_frame_json_describes_the_env_state(show):
         assert got[3] is bool(leg.ground_contact)
     assert frame["main"] == pytest.approx(0.8) and frame["side"] == -1
     assert frame["time_left"] == pytest.approx(299 / 50)
-    assert frame["obs"] == pytest.approx(s.obs.tolist(), abs=1e-5)
-    assert ("intervened" in frame) is show and (not show or frame["intervened"] is True)
+    assert frame["obs"] == pytest.approx(sim.sessions[s.key].obs.tolist(), abs=1e-5)
+    assert ("intervened" in frame) is show and (not show or frame["intervened"] is False)  # pilot mode
     assert "mode" not in frame

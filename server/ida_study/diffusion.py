@@ -46,6 +46,10 @@ class DDPMSchedule:
             torch.arange(T + 1) > 1, self.betas * (1 - prev) / (1 - self.alpha_bars).clamp_min(1e-12),
             torch.zeros(1, dtype=torch.float64))
         self._f32 = {k: getattr(self, k).float() for k in ("betas", "alphas", "alpha_bars", "posterior_var")}
+        f = self._f32
+        # Per-step constants of `step`, computed with the same float32 operations it performs.
+        self.step_constants = [(f["betas"][t] / (1 - f["alpha_bars"][t]).sqrt(), f["alphas"][t].sqrt(),
+                                f["posterior_var"][t].sqrt()) for t in range(T + 1)]
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Sample x_t ~ q(x_t | x_0) for integer timesteps ``t`` (shape (B,))."""
@@ -86,6 +90,8 @@ class NoisePredictor(nn.Module):
 class DiffusionCopilot(nn.Module):
     """The copilot: a NoisePredictor plus its schedule, with partial diffusion of pilot actions."""
 
+    uniform_fast_path = True  # see `_diffuse_uniform`; False forces the general per-row path
+
     def __init__(self, cfg: DiffusionConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg or DiffusionConfig()
@@ -108,6 +114,8 @@ class DiffusionCopilot(nn.Module):
     def partial_diffuse_t(self, state: torch.Tensor, action: torch.Tensor, k: torch.Tensor,
                           generator: torch.Generator | None = None) -> torch.Tensor:
         """Noise each row's action to its own step k (tensor (B,)), then denoise to 0. k = 0: identity."""
+        if self.uniform_fast_path and k.numel() and bool((k == k[0]).all()) and int(k[0]) > 0:
+            return self._diffuse_uniform(state, action, int(k[0]), generator)
         noise = torch.randn(action.shape, generator=generator)
         x = torch.where((k > 0).unsqueeze(-1), self.schedule.add_noise(action, noise, k), action)
         for t in range(int(k.max().item()) if k.numel() else 0, 0, -1):
@@ -117,6 +125,28 @@ class DiffusionCopilot(nn.Module):
             x = torch.where(rows.unsqueeze(-1), self.schedule.step(eps, t, x, z), x)
         out = torch.where((k > 0).unsqueeze(-1), x.clamp(-1.0, 1.0), action)
         return out
+
+    def _diffuse_uniform(self, state: torch.Tensor, action: torch.Tensor, k: int,
+                         generator: torch.Generator | None) -> torch.Tensor:
+        """`partial_diffuse_t` when every row has the same k > 0 (the usual batch: one γ for all): the
+        same arithmetic, in the same order and with the same random draws, but with the timestep's
+        embeddings and schedule constants taken once per step instead of gathered per row, and no
+        row masks. Half the tensor operations; results equal the general path's (tested)."""
+        sched, consts, net = self.schedule._f32, self.schedule.step_constants, self.net
+        noise = torch.randn(action.shape, generator=generator)
+        ab_k = sched["alpha_bars"][k]
+        x = ab_k.sqrt() * action + (1 - ab_k).sqrt() * noise
+        for t in range(k, 0, -1):
+            h = torch.cat([x, state], dim=-1)
+            for layer, emb in zip(net.layers, net.t_embed, strict=True):
+                h = F.softplus(layer(h) * emb.weight[t])
+            eps = net.out(h)
+            z = torch.randn(action.shape, generator=generator)
+            coef, sqrt_alpha, sigma = consts[t]
+            x = (x - coef * eps) / sqrt_alpha
+            if t > 1:
+                x = x + sigma * z
+        return x.clamp(-1.0, 1.0)
 
     def __call__(self, state: np.ndarray, action: np.ndarray, gamma: float | np.ndarray = 0.2,
                  generator: torch.Generator | None = None) -> np.ndarray:  # type: ignore[override]

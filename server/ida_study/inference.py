@@ -1,46 +1,40 @@
-"""Copilot and IA inference in a worker process: `ProcessController`.
+"""A worker process for the game's inference and physics: `WorkerProcess`.
 
-The live game's server process runs the websockets (event loop), the env steps of every tick and
-the SQLite writer, and they share one interpreter lock. The batched decision of a tick (10 reverse
-diffusion steps of the copilot, then the twin critics on 2·B·G inputs for IA) is the largest single
-piece of a tick's work; run in a thread of that process it competes with the sockets, and the server
-stays on one core (docs/results/load.md). `ProcessController` has `Controller.decide`'s signature
-and runs it in a child process of its own, so inference uses the machine's other core while the
-server keeps serving.
+The live game's server process runs the websockets on its event loop and the SQLite writer on a
+thread, and they share one interpreter lock. The tick's computation (the batched decision: 10
+reverse diffusion steps of the copilot, the twin critics on 2·B·G inputs for IA; then every env
+step) is most of a tick's CPU; computed inside that process it competes with the sockets, and the
+server stays on one core (docs/results/load.md). `WorkerProcess` builds an object in a child
+process of its own and calls its methods there, so that work uses the machine's other core while
+the server keeps serving. The game uses it for its `Simulator` (`ida_study.app.game.sim`).
 
-- The child builds its controller itself from a picklable factory (default: `load_controller` on the
-  shipped weights), so a missing or corrupt weights file fails `start()` with the child's error.
-- Decisions are bit-identical to an in-process `Controller` given the same ``rng``: the torch seed is
-  drawn here, in the caller's process, and sent with the batch.
-- Errors inside ``decide`` (e.g. an unknown mode) are re-raised here with their type and message.
-  If the child dies or does not answer within ``timeout_s``, `decide` raises `InferenceError` and
-  the next call starts a fresh child (the hub fails only the sessions of that tick).
+- The child builds its object itself from a picklable factory, so a missing or corrupt weights file
+  fails `start()` with the child's own error (FileNotFoundError, ...).
+- Errors inside a call are re-raised in the caller with their type and message. If the child dies
+  or does not answer within ``timeout_s``, the call raises `InferenceError` and the next call starts
+  a fresh child (whose object starts from scratch: state in the old one is gone).
+- `call_async` awaits the answer on the event loop instead of blocking a thread.
 - Calls are serialised by a lock: one request in flight at a time.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import multiprocessing as mp
+import os
 import pickle
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from multiprocessing.connection import Connection
-from pathlib import Path
 from typing import Any
-
-import numpy as np
-
-from ida_study.control import Controller, Decision, load_controller, torch_seed
 
 log = logging.getLogger("ida_study.inference")
 
-INFERENCE_MODES = ("process", "thread")
-
 
 class InferenceError(RuntimeError):
-    """The inference worker died, failed to start, or did not answer in time."""
+    """The worker process died, failed to start, or did not answer in time."""
 
 
 def _portable(exc: BaseException) -> BaseException:
@@ -52,13 +46,13 @@ def _portable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _worker_main(conn: Connection, factory: Callable[..., Controller], args: tuple, torch_threads: int) -> None:
-    """The child: build the controller, then answer decide requests until told to stop or orphaned."""
+def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple, torch_threads: int) -> None:
+    """The child: build the object, then answer method calls until told to stop or orphaned."""
     import torch
 
     torch.set_num_threads(torch_threads)
     try:
-        controller = factory(*args)
+        obj = factory(*args)
     except BaseException as exc:  # noqa: BLE001 - every start failure goes back to the parent
         conn.send(("error", _portable(exc)))
         return
@@ -70,21 +64,20 @@ def _worker_main(conn: Connection, factory: Callable[..., Controller], args: tup
             return
         if request is None:
             return
-        call_args, call_kwargs = request
+        method, call_args, call_kwargs = request
         try:
-            d = controller.decide(*call_args, **call_kwargs)
-            reply = ("ok", (d.executed, d.copilot, d.intervened, d.advantage))
+            reply = ("ok", getattr(obj, method)(*call_args, **call_kwargs))
         except Exception as exc:  # noqa: BLE001 - the caller re-raises it
             reply = ("error", _portable(exc))
         conn.send(reply)
 
 
-class ProcessController:
-    """`Controller.decide` served by a child process (see the module docstring)."""
+class WorkerProcess:
+    """An object built and called in a child process (see the module docstring)."""
 
     def __init__(
         self,
-        factory: Callable[..., Controller] = load_controller,
+        factory: Callable[..., Any],
         args: tuple = (),
         *,
         torch_threads: int = 1,
@@ -104,13 +97,15 @@ class ProcessController:
         self._conn: Connection | None = None
         self._lock = threading.Lock()
         self._closed = False
+        self._spawned = False
+        self._unread = 0  # answers not yet read: a cancelled call_async leaves one behind
 
     # -- lifecycle -------------------------------------------------------------------------------
-    def start(self) -> ProcessController:
-        """Start the child and wait until its controller is loaded; re-raises the child's load error."""
+    def start(self) -> WorkerProcess:
+        """Start the child and wait until its object is built; re-raises the child's error."""
         with self._lock:
             if self._closed:
-                raise InferenceError("this ProcessController was closed")
+                raise InferenceError("this WorkerProcess was closed")
             if self._proc is None:
                 self._spawn()
         return self
@@ -128,12 +123,12 @@ class ProcessController:
         child.close()  # the child holds its end; ours closing lets recv() see the child's death
         try:
             if not parent.poll(self.start_timeout_s):
-                raise InferenceError(f"the inference worker did not start within {self.start_timeout_s:g} s")
+                raise InferenceError(f"the worker process did not start within {self.start_timeout_s:g} s")
             status, payload = parent.recv()
         except (EOFError, OSError) as exc:
             proc.join(5)
             self._kill(proc, parent)
-            raise InferenceError(f"the inference worker exited while starting (exit code {proc.exitcode})") from exc
+            raise InferenceError(f"the worker process exited while starting (exit code {proc.exitcode})") from exc
         except BaseException:
             self._kill(proc, parent)
             raise
@@ -141,7 +136,8 @@ class ProcessController:
             self._kill(proc, parent)
             raise payload
         self._proc, self._conn = proc, parent
-        log.info("inference worker %d ready in %.1f s", proc.pid, time.monotonic() - t0)
+        self._spawned = True
+        log.info("worker process %d ready in %.1f s", proc.pid, time.monotonic() - t0)
 
     @staticmethod
     def _kill(proc: Any, conn: Connection) -> None:
@@ -156,6 +152,7 @@ class ProcessController:
             self._closed = True
             proc, conn = self._proc, self._conn
             self._proc = self._conn = None
+            self._unread = 0
             if proc is None or conn is None:
                 return
             try:
@@ -165,70 +162,100 @@ class ProcessController:
                 pass
             self._kill(proc, conn)
 
-    def __enter__(self) -> ProcessController:
+    def __enter__(self) -> WorkerProcess:
         return self.start()
 
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    # -- decisions -------------------------------------------------------------------------------
-    def decide(
-        self,
-        obs: np.ndarray,
-        pilot_actions: np.ndarray,
-        modes: Sequence[str],
-        gammas: Sequence[float] | np.ndarray,
-        goals: Sequence[np.ndarray] | None = None,
-        rng: np.random.Generator | None = None,
-        *,
-        seed: int | None = None,
-    ) -> Decision:
-        """As `Controller.decide`, computed in the child."""
-        if seed is None and rng is not None:
-            seed = torch_seed(rng)
-        request = ((np.asarray(obs), np.asarray(pilot_actions), list(modes), np.asarray(gammas),
-                    None if goals is None else list(goals)), {"seed": seed})
+    # -- calls -----------------------------------------------------------------------------------
+    def call(self, method: str, *args, **kwargs) -> Any:
+        """``obj.method(*args, **kwargs)`` in the child (blocks the calling thread meanwhile)."""
+        request = (method, args, kwargs)
         with self._lock:
-            if self._closed:
-                raise InferenceError("this ProcessController was closed")
-            if self._proc is None:
-                self.restarts += 1
-                log.warning("starting a new inference worker (restart %d)", self.restarts)
-                self._spawn()
-            conn, proc = self._conn, self._proc
-            assert conn is not None
+            conn, proc = self._connection()
             try:
                 conn.send(request)
+                self._unread += 1
                 if not conn.poll(self.timeout_s):
-                    raise InferenceError(f"the inference worker did not answer within {self.timeout_s:g} s")
-                status, payload = conn.recv()
+                    raise InferenceError(f"the worker process did not answer within {self.timeout_s:g} s")
+                reply = conn.recv()
+                self._unread -= 1
             except (EOFError, OSError, InferenceError) as exc:
-                self._proc = self._conn = None
-                self._kill(proc, conn)
-                if isinstance(exc, InferenceError):
-                    raise
-                raise InferenceError(f"the inference worker died (exit code {proc.exitcode}); "
-                                     "the next decision starts a new one") from exc
+                raise self._broken(proc, conn, exc) from exc
+        return self._result(reply)
+
+    async def call_async(self, method: str, *args, **kwargs) -> Any:
+        """As `call`, awaiting the answer on the running event loop (which stays free meanwhile).
+        Not to be mixed with `call` from the loop's own thread."""
+        loop = asyncio.get_running_loop()
+        request = (method, args, kwargs)
+        if not self._lock.acquire(blocking=False):  # a thread is mid-call: wait for it off the loop
+            await loop.run_in_executor(None, self._lock.acquire)
+        try:
+            if self._proc is None and not self._closed:  # (re)start off the loop: it takes a second or two
+                await loop.run_in_executor(None, self._connection)
+            conn, proc = self._connection()
+            try:
+                conn.send(request)
+                self._unread += 1
+                readable = loop.create_future()
+                fd = conn.fileno()
+                loop.add_reader(fd, lambda: readable.done() or readable.set_result(None))
+                try:
+                    await asyncio.wait_for(readable, self.timeout_s)
+                finally:
+                    loop.remove_reader(fd)
+                    os.set_blocking(fd, True)  # the loop made it non-blocking; an answer may be longer
+                    # than the pipe's buffer, and recv must wait for the rest of it
+                reply = conn.recv()
+                self._unread -= 1
+            except TimeoutError as exc:
+                raise self._broken(proc, conn, InferenceError(
+                    f"the worker process did not answer within {self.timeout_s:g} s")) from exc
+            except (EOFError, OSError) as exc:
+                raise self._broken(proc, conn, exc) from exc
+        finally:
+            self._lock.release()
+        return self._result(reply)
+
+    def _connection(self) -> tuple[Connection, Any]:
+        """The live child's pipe (lock held): starts a new child after a crash, and discards the
+        answer to a request whose caller was cancelled while waiting."""
+        if self._closed:
+            raise InferenceError("this WorkerProcess was closed")
+        if self._proc is None:
+            if self._spawned:
+                self.restarts += 1
+                log.warning("starting a new worker process (restart %d)", self.restarts)
+            self._spawn()
+        conn, proc = self._conn, self._proc
+        assert conn is not None
+        try:
+            while self._unread:
+                if not conn.poll(self.timeout_s):
+                    raise InferenceError(f"the worker process did not answer within {self.timeout_s:g} s")
+                conn.recv()
+                self._unread -= 1
+        except (EOFError, OSError, InferenceError) as exc:
+            raise self._broken(proc, conn, exc) from exc
+        return conn, proc
+
+    def _broken(self, proc: Any, conn: Connection, exc: BaseException) -> InferenceError:
+        """Forget a dead or hung child (the next call starts another); the error to raise."""
+        self._proc = self._conn = None
+        self._unread = 0
+        self._kill(proc, conn)
+        if isinstance(exc, InferenceError):
+            return exc
+        if isinstance(exc, EOFError):
+            return InferenceError(f"the worker process died (exit code {proc.exitcode}); "
+                                  "the next call starts a new one")
+        return InferenceError(f"the pipe to the worker process failed ({exc!r}); the next call starts a new one")
+
+    @staticmethod
+    def _result(reply: tuple[str, Any]) -> Any:
+        status, payload = reply
         if status != "ok":
             raise payload
-        return Decision(*payload)
-
-
-def open_controller(
-    weights_dir: str | Path | None = None,
-    *,
-    inference: str = "process",
-    torch_threads: int = 1,
-    q_reduce: str = "min",
-) -> Controller | ProcessController:
-    """The game's controller on ``weights_dir`` (default: the shipped weights).
-
-    ``inference="process"``: a started `ProcessController`; ``"thread"``: an in-process `Controller`.
-    Missing weights raise FileNotFoundError either way.
-    """
-    if inference not in INFERENCE_MODES:
-        raise ValueError(f"inference must be one of {INFERENCE_MODES}, got {inference!r}")
-    wd = None if weights_dir is None else str(weights_dir)
-    if inference == "thread":
-        return load_controller(wd, q_reduce)
-    return ProcessController(load_controller, (wd, q_reduce), torch_threads=torch_threads).start()
+        return payload

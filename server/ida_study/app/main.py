@@ -1,7 +1,8 @@
 """The FastAPI app: the study's participant and admin routes, the game, and the web client.
 
 `create_app(settings)` builds everything from the settings; its lifespan starts the game's writer
-thread and the shared tick scheduler, and loads the controller (expert + diffusion copilot).
+thread, the simulator (the envs and the controller: expert + diffusion copilot, in the inference
+worker process by default) and the shared tick scheduler.
 Routers are included below, one line each.
 """
 
@@ -17,10 +18,10 @@ from fastapi.staticfiles import StaticFiles
 from ida_study.app.config import Settings
 from ida_study.app.db import init_db, make_engine
 from ida_study.app.game.hub import BlockSource, GameHub
+from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.routes import game
-from ida_study.control import Controller
-from ida_study.inference import ProcessController, open_controller
+from ida_study.control import Controller, load_controller
 
 log = logging.getLogger("ida_study.app")
 
@@ -30,29 +31,43 @@ log = logging.getLogger("ida_study.app")
 UVICORN_WS_OPTIONS = {"ws_max_size": 1 << 16, "ws_per_message_deflate": False}
 
 
-def load_game_controller(settings: Settings) -> Controller | ProcessController | None:
-    """The configured controller (``settings.inference``: a worker process or in-process), or None
-    when its weights are missing."""
+def open_simulation(settings: Settings, controller: Controller | Simulation | None = None) -> tuple[Simulation, bool]:
+    """Where the game's envs and controller live, and whether the app owns it (closes it at shutdown).
+
+    A `Controller` given: in this process, on a worker thread. A `Simulation` given (e.g. the
+    `SimulatorProcess` that `ida-study serve` starts): used as it is. None: as ``settings.inference``
+    says, on ``settings.weights_dir``; without weights only pilot-mode blocks can run.
+    """
+    if controller is not None and hasattr(controller, "run"):
+        return controller, False
+    if controller is not None:
+        return ThreadSimulator(controller), True
+    if settings.inference == "thread":
+        try:
+            ctrl = load_controller(settings.weights_dir)
+        except FileNotFoundError as exc:
+            log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
+            ctrl = None
+        return ThreadSimulator(ctrl), True
     try:
-        return open_controller(settings.weights_dir, inference=settings.inference,
-                               torch_threads=settings.torch_threads)
+        return open_simulator_process(settings.weights_dir, torch_threads=settings.torch_threads), True
     except FileNotFoundError as exc:
         log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
-        return None
+        return open_simulator_process(torch_threads=settings.torch_threads, with_controller=False), True
 
 
 def create_app(
     settings: Settings | None = None,
     *,
-    controller: Controller | None = None,
+    controller: Controller | Simulation | None = None,
     blocks: BlockSource | None = None,
     study: bool = True,
     outcome_s: float = 1.5,
 ) -> FastAPI:
     """The app for ``settings`` (defaults from the environment).
 
-    ``controller``: a `Controller` or `ProcessController`, owned by the caller (default: opened from
-    ``settings.weights_dir`` at start as ``settings.inference`` says, and closed at shutdown).
+    ``controller``: a `Controller` (run on a worker thread of this process), or a started
+    `SimulatorProcess` owned by the caller; default: opened at start as `open_simulation` says.
     ``blocks``: which block a participant plays (default: the participant journey).
     ``study``: mount the participant/admin routes on the protocol (False: the game alone, for tests
     and benchmarks that make their own participants). ``outcome_s``: outcome display between episodes.
@@ -65,9 +80,8 @@ def create_app(
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.torch_threads)  # inference runs in the tick; leave cores to I/O
         writer = GameWriter(engine).start()
-        owned = controller is None
-        ctrl = load_game_controller(settings) if owned else controller
-        hub = GameHub(writer, ctrl, blocks, outcome_s=outcome_s)
+        sim, owned = open_simulation(settings, controller)
+        hub = GameHub(writer, sim, blocks, outcome_s=outcome_s)
         app.state.hub = hub
         hub.start()
         try:
@@ -76,8 +90,8 @@ def create_app(
             await hub.stop()
             writer.stop()
             engine.dispose()
-            if owned and isinstance(ctrl, ProcessController):
-                ctrl.close()
+            if owned:
+                sim.close()
 
     app = FastAPI(title="IDA Study", lifespan=lifespan)
     app.state.settings = settings

@@ -42,11 +42,15 @@ def run(args: argparse.Namespace) -> int:
     controller = None
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
-        from ida_study.inference import open_controller
-
         try:
-            controller = open_controller(settings.weights_dir, inference=settings.inference,
-                                         torch_threads=settings.torch_threads)
+            if settings.inference == "process":
+                from ida_study.app.game.sim import open_simulator_process
+
+                controller = open_simulator_process(settings.weights_dir, torch_threads=settings.torch_threads)
+            else:
+                from ida_study.control import load_controller
+
+                controller = load_controller(settings.weights_dir)
         except FileNotFoundError as exc:
             print(f"ida-study serve: the protocol has {'/'.join(assisted)} conditions but {exc}", file=sys.stderr)
             return 2

@@ -1,11 +1,13 @@
 """The shared tick scheduler: every game session of the process, stepped in batches.
 
 One asyncio task runs the loop. Each pass it collects the sessions whose next step is due (sessions
-at the same steps-per-second share one tick grid, so they fall due together), applies each one's
-latest input, makes ONE `Controller.decide` call for all assisted sessions of the tick, steps each
-env, queues the frames and the step rows, and sleeps until the next due step. The decision and the
-env steps run on one worker thread (torch releases the GIL, so the event loop keeps serving
-sockets on the other core meanwhile); everything else stays on the loop. Rows go to the
+at the same steps-per-second share one tick grid, so they fall due together) and those starting an
+episode, and sends them to the `Simulator` in ONE request: it resets those envs, makes ONE batched
+`Controller.decide` call for all assisted sessions of the tick with each one's latest input, and
+steps each env. Back on the loop, the hub queues the frames and the step rows and sleeps until the
+next due step. The simulator runs in the inference worker process by default
+(``IDA_STUDY_INFERENCE=process``: the loop serves sockets while it computes, on the other core), or
+on a worker thread of this process (``thread``). Rows go to the
 `GameWriter` thread; frames go to a per-connection outbox drained by its own task, so neither the
 database nor a slow client holds up a tick.
 
@@ -22,7 +24,6 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Protocol
 
@@ -35,17 +36,18 @@ from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_m
 from ida_study.app.game.session import (
     GameSession,
     Phase,
-    StepResult,
     close_connection,
     open_block,
     open_connection,
 )
+from ida_study.app.game.sim import TickReply, TickRequest
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.models import Block, Participant
+from ida_study.inference import InferenceError
 from ida_study.study.blockspec import BlockSpec
 
 if TYPE_CHECKING:
-    from ida_study.control import Controller
+    from ida_study.app.game.sim import Simulation
 
 log = logging.getLogger("ida_study.game")
 
@@ -189,7 +191,7 @@ class GameHub:
     def __init__(
         self,
         writer: GameWriter,
-        controller: Controller | None = None,
+        sim: Simulation,
         blocks: BlockSource | None = None,
         *,
         outcome_s: float = 1.5,
@@ -197,7 +199,7 @@ class GameHub:
         seed: int | None = None,
     ) -> None:
         self.writer = writer
-        self.controller = controller  # None: only pilot-mode blocks can run
+        self.sim = sim  # where the envs and the controller live (a worker process or a thread)
         self.blocks: BlockSource = blocks or JourneyBlocks()
         self.outcome_s = outcome_s
         self.late_after = late_after
@@ -206,22 +208,28 @@ class GameHub:
         self.stats = TickStats()
         self._task: asyncio.Task | None = None
         self._wake = asyncio.Event()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ida-game-tick")
-        self._in_tick = False  # a tick's computation is running on the worker thread
+        self._stopping = False
+        self._in_tick = False  # a tick's request is with the simulator
         self._deferred: list[_Client] = []  # disconnects to complete once that tick is published
+        self._closes: list[int] = []  # simulator keys of sessions gone, sent with the next request
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="ida-game-ticks")
 
     async def stop(self) -> None:
-        """Stop ticking; open episodes are stored as aborted and connections closed."""
+        """Stop ticking (a tick in flight is published first); open episodes are stored as aborted
+        and connections closed."""
         if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            self._stopping = True
+            self._wake.set()
+            try:
+                await asyncio.wait_for(asyncio.shield(self._task), 15.0)
+            except TimeoutError:
+                self._task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._task
             self._task = None
-        self._pool.shutdown(wait=True)  # a tick still computing finishes before its sessions close
         self._in_tick = False
         for client in list(self.clients.values()):
             client.outbox.close(1001, "server shutting down")
@@ -229,22 +237,29 @@ class GameHub:
 
     # -- the tick loop ---------------------------------------------------------------------------
     async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
+        while not self._stopping:
             try:
                 now = time.monotonic()
-                due, wake = self._advance(now)
-                if due:
+                due, resets, wake = self._advance(now)
+                if due or resets or self._closes:
                     t0 = time.perf_counter()
-                    due_at = min(s.next_due for s in due)
+                    steps = [s.step_in() for s in due]
+                    req = TickRequest(resets=[s.reset_in() for s in resets], steps=[x for x, _ in steps],
+                                      closes=self._closes)
+                    self._closes = []
                     self._in_tick = True
                     try:
-                        # Inference and physics run on the worker thread: torch releases the GIL,
-                        # so the loop keeps reading inputs and sending frames meanwhile.
-                        computed = await loop.run_in_executor(self._pool, self._compute, due)
+                        reply: TickReply | BaseException = await self.sim.run(req, self.rng)
+                    except InferenceError as exc:  # the worker died, and every env with it
+                        reply = exc
                     finally:
                         self._in_tick = False
-                    self._publish(due, computed, now, now - due_at, t0)
+                    if isinstance(reply, BaseException):
+                        self._lost_simulator(reply)
+                    else:
+                        self._publish_resets(resets, reply.resets, time.monotonic())
+                        if due:
+                            self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
                     wake = min([wake] + [s.next_due for s in due if s.phase is Phase.PLAYING])
             except Exception:  # never let one bad tick end the game for everyone
                 log.exception("game tick failed")
@@ -253,6 +268,8 @@ class GameHub:
                 for client in self._deferred:
                     self._finish_detach(client)
                 self._deferred.clear()
+            if self._stopping:
+                return
             delay = wake - time.monotonic()
             if delay > 0:
                 self._wake.clear()
@@ -261,65 +278,36 @@ class GameHub:
             else:
                 await asyncio.sleep(0)  # let sockets and other tasks run between ticks
 
-    def _advance(self, now: float) -> tuple[list[GameSession], float]:
-        """Move sessions through countdown / outcome phases; returns the sessions due and the next wake."""
+    def _advance(self, now: float) -> tuple[list[GameSession], list[GameSession], float]:
+        """Move sessions through countdown / outcome phases; returns the sessions due to step, those
+        to reset, and the next wake."""
         due: list[GameSession] = []
+        resets: list[GameSession] = []
         wake = now + 0.05
         for client in list(self.clients.values()):
             s = client.session
             if s.phase is Phase.COUNTDOWN and now >= s.phase_until:
                 s.begin_playing(now)
             elif s.phase is Phase.OUTCOME and now >= s.phase_until:
-                s.start_episode(now)
+                s.start_episode()
             if s.phase is Phase.PLAYING:
                 if s.next_due <= now:
                     due.append(s)
                 else:
                     wake = min(wake, s.next_due)
+            elif s.phase is Phase.RESETTING:
+                resets.append(s)
             elif s.phase in (Phase.COUNTDOWN, Phase.OUTCOME):
                 wake = min(wake, s.phase_until)
-        return due, wake
+        return due, resets, wake
 
-    def _compute(self, due: list[GameSession]) -> list[StepResult | BaseException]:
-        """One tick's work for ``due`` (worker thread): ONE batched decision, then each env step."""
-        inputs = [s.input for s in due]  # read once: the loop may replace them while this runs
-        obs = np.stack([s.obs for s in due])
-        pilot = np.array([(inp.main, inp.side) for inp in inputs], dtype=np.float32)
-        executed = pilot.copy()
-        copilot = np.full_like(pilot, np.nan)
-        intervened = np.zeros(len(due), dtype=bool)
-        advantage = np.full(len(due), np.nan, dtype=np.float32)
-        # Pilot-mode rows need no inference; all assisted rows share one batched decision.
-        assisted = [i for i, s in enumerate(due) if s.spec.mode != "pilot"]
-        failed: BaseException | None = None
-        if assisted:
-            try:
-                dec = self.controller.decide(
-                    obs[assisted],
-                    pilot[assisted],
-                    [due[i].spec.mode for i in assisted],
-                    [due[i].spec.gamma for i in assisted],
-                    [due[i].goals for i in assisted],
-                    rng=self.rng,
-                )
-                executed[assisted] = dec.executed
-                copilot[assisted] = dec.copilot
-                intervened[assisted] = dec.intervened
-                advantage[assisted] = dec.advantage
-            except Exception as exc:  # the assisted sessions stop; pilot-mode ones step on
-                failed = exc
-        server_ts = time.time()
-        out: list[StepResult | BaseException] = []
-        for i, s in enumerate(due):
-            if failed is not None and s.spec.mode != "pilot":
-                out.append(failed)
-                continue
-            try:
-                out.append(s.step(executed[i], copilot[i], bool(intervened[i]), float(advantage[i]), server_ts,
-                                  inputs[i]))
-            except Exception as exc:  # one broken session must not take the others down
-                out.append(exc)
-        return out
+    def _publish_resets(self, sessions: list[GameSession], outs: list, now: float) -> None:
+        for s, out in zip(sessions, outs, strict=True):
+            if isinstance(out, BaseException):
+                log.error("resetting participant %s failed", s.participant_id, exc_info=out)
+                self._fail(s, "the game hit an internal error; please reload the page")
+            elif s.phase is Phase.RESETTING:  # else it was detached meanwhile
+                s.on_reset(out, now)
 
     def _publish(self, due: list[GameSession], computed: list, now: float, lateness: float, t0: float) -> None:
         """Back on the loop: queue rows (before episodes close), send frames, close ended episodes.
@@ -334,11 +322,12 @@ class GameHub:
             stats.late_ticks += 1
         rows = []
         ended: list[tuple[GameSession, str]] = []
-        for s, res in zip(due, computed, strict=True):
-            if isinstance(res, BaseException):
-                log.error("stepping participant %s failed", s.participant_id, exc_info=res)
+        for s, out in zip(due, computed, strict=True):
+            if isinstance(out, BaseException):
+                log.error("stepping participant %s failed", s.participant_id, exc_info=out)
                 self._fail(s, "the game hit an internal error; please reload the page")
                 continue
+            res = s.on_step(out)
             rows.append((s.episode, res.row))
             client = self.clients.get(s.participant_id)
             if client is not None and client.session is s:
@@ -354,6 +343,14 @@ class GameHub:
         for s, outcome in ended:
             s.end_episode(outcome, now)
         stats.durations.append(time.perf_counter() - t0)
+
+    def _lost_simulator(self, exc: BaseException) -> None:
+        """The simulator's process died: every session's env is gone. Each connection is closed
+        with an error (its open episode stored as aborted); a reload resumes it on a fresh worker."""
+        log.error("the game's worker process failed; closing all %d game connections", len(self.clients),
+                  exc_info=exc)
+        for client in list(self.clients.values()):
+            self._fail(client.session, "the game hit an internal error; please reload the page")
 
     # -- connections -----------------------------------------------------------------------------
     async def serve(self, ws: WebSocket, token: str) -> None:
@@ -400,7 +397,7 @@ class GameHub:
             session.phase = Phase.FINISHING
             self._finish_block(client, None)
         else:
-            session.start_episode(time.monotonic())
+            session.start_episode()
         self._wake.set()
         log.info("participant %s connected: %s block %s (%s), %d/%d episodes done, %d aborted",
                  participant_id, spec.kind, spec.block_index, spec.condition_id, completed, spec.n_episodes,
@@ -439,7 +436,7 @@ class GameHub:
             await self._refuse(ws, CLOSE_NO_BLOCK, "no_block",
                                f"no game block is running for this participant (state {state!r})", state=state)
             return None
-        if spec.mode != "pilot" and self.controller is None:
+        if spec.mode != "pilot" and not self.sim.has_controller:
             await self._refuse(ws, CLOSE_ERROR, "no_controller",
                                f"this server has no copilot loaded, so it cannot run {spec.mode!r} blocks")
             return None
@@ -508,6 +505,7 @@ class GameHub:
     def _finish_detach(self, client: _Client) -> None:
         if client.session.phase not in (Phase.FINISHING, Phase.DONE):
             client.session.abort_episode()
+        self._closes.append(client.session.key)  # the simulator drops its env with the next request
         self.writer.submit(close_connection(client.connection_id, client.reason))
         log.info("participant %s disconnected: %s", client.session.participant_id, client.reason)
 

@@ -14,7 +14,6 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ida_study.app.game.messages import PilotInput
 from ida_study.app.models import Block, Episode, Step
 from ida_study.study.blockspec import BlockSpec
 
@@ -56,6 +55,7 @@ def _timing(session: Session, ep: Episode, n_steps: int) -> tuple[int, int]:
 def replay(session: Session, episode_id: int, tolerance: float = 1e-4) -> Replay | None:
     """Re-simulate episode ``episode_id``; None if there is no such episode."""
     from ida_study.app.game.session import GameSession
+    from ida_study.app.game.sim import Simulator, StepIn, TickRequest
 
     ep = session.get(Episode, episode_id)
     if ep is None:
@@ -69,17 +69,17 @@ def replay(session: Session, episode_id: int, tolerance: float = 1e-4) -> Replay
                      steps_per_second=steps_per_second, step_limit=step_limit, seed=ep.seed, countdown_s=0.0)
     sent: list[dict] = []
     game = GameSession(ep.participant_id, spec, ep.block_id, 0, _Collect(), sent.append, lambda job: None)
-    game.start_episode(0.0)  # resets with spec.seed + 0 = the episode's seed
+    sim = Simulator(None)  # pilot mode: each step executes the action it is given, here the stored one
+    game.on_reset(sim.handle(TickRequest(resets=[game.reset_in()])).resets[0], 0.0)  # seed + 0 = the episode's
     episode_msg, frames = sent[0], [sent[1]]
-    error = abs(float(game.obs[8]) - ep.pad_x)
-    nan = np.array([np.nan, np.nan], dtype=np.float32)
+    state = sim.sessions[game.key]
+    error = abs(float(state.obs[8]) - ep.pad_x)
     for st in steps:
         stored = np.array([getattr(st, c) for c in OBS_COLUMNS], dtype=np.float64)
-        error = max(error, float(np.max(np.abs(game.obs.astype(np.float64) - stored))))
-        executed = np.array([st.exec_main, st.exec_side], dtype=np.float32)
-        inp = PilotInput(seq=st.input_seq if st.input_seq is not None else -1, client_ts=st.client_ts or 0.0,
-                         main=st.pilot_main, side=st.pilot_side)
-        res = game.step(executed, nan, bool(st.intervened), float("nan"), st.server_ts, inp)
+        error = max(error, float(np.max(np.abs(state.obs.astype(np.float64) - stored))))
+        step = StepIn(game.key, st.exec_main, st.exec_side, st.input_seq if st.input_seq is not None else -1,
+                      st.client_ts or 0.0)
+        res = game.on_step(sim.handle(TickRequest(steps=[step])).steps[0])
         frame = res.frame
         frame["intervened"] = bool(st.intervened)  # a replay is for the researcher: always shown
         frames.append(frame)

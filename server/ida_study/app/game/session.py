@@ -21,6 +21,7 @@ A `GameSession` is pure game state driven by the hub's ticks; all database work 
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Callable
@@ -33,22 +34,18 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from ida_study.app.game.messages import PilotInput
+from ida_study.app.game.sim import STEP_FIELDS, ResetIn, ResetOut, SimSpec, StepIn, StepOut
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
 from ida_study.app.models import Block, Connection, Episode
-from ida_study.envs import CHUNK_W, N_CHUNKS, GoalLunarLander, H, W
+from ida_study.envs import CHUNK_W, N_CHUNKS, H, W
 from ida_study.study.blockspec import BlockSpec
 
 ABORTED = "aborted"
-
-# The frame message without its closing brace (see GameSession.frame_json).
-_FRAME = (
-    '{"type":"frame","t":%d,"seq":%d,"lander":[%.4f,%.4f,%.4f],'
-    '"legs":[[%.4f,%.4f,%.4f,%s],[%.4f,%.4f,%.4f,%s]],"main":%.3f,"side":%d,"time_left":%.2f,'
-    '"obs":[%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f]'
-)
+_KEYS = itertools.count(1)  # simulator keys: unique per GameSession of the process
 
 
 class Phase(StrEnum):
+    RESETTING = "resetting"  # waiting for the simulator to reset the env for the next episode
     COUNTDOWN = "countdown"  # reset done, waiting countdown_s before the first step
     PLAYING = "playing"
     OUTCOME = "outcome"  # showing the outcome before the next episode
@@ -74,7 +71,11 @@ class StepResult:
 
 
 class GameSession:
-    """State of one participant's block between connect and disconnect (or block end)."""
+    """State of one participant's block between connect and disconnect (or block end).
+
+    The env itself lives in the hub's `Simulator` (under ``key``); this side keeps the episode's
+    bookkeeping, its database rows and the messages to the client.
+    """
 
     def __init__(
         self,
@@ -87,6 +88,7 @@ class GameSession:
         finish: Callable[[Callable[[Session], None]], None],
         outcome_s: float = 1.5,
     ) -> None:
+        self.key = next(_KEYS)
         self.participant_id = participant_id
         self.spec = spec
         self.block_id = block_id
@@ -96,15 +98,14 @@ class GameSession:
         self.finish = finish  # given the last episode's closing job; commits it with the block's end
         self.outcome_s = outcome_s
         self.period = 1.0 / spec.steps_per_second
-        self.env = GoalLunarLander(max_episode_steps=spec.step_limit)
-        self.goals = np.asarray(spec.goals, dtype=np.float32)
-        self.phase = Phase.COUNTDOWN
+        self.sim_spec = SimSpec(step_limit=spec.step_limit, steps_per_second=spec.steps_per_second,
+                                show_interventions=spec.show_interventions, mode=spec.mode,
+                                gamma=float(spec.gamma), goals=np.asarray(spec.goals, dtype=np.float32))
+        self.phase = Phase.RESETTING
         self.phase_until = 0.0  # monotonic time the countdown / outcome display ends
         self.tick_no = 0  # next step is due at tick_no * period (a grid shared by equal rates)
         self.input = PilotInput(seq=-1, client_ts=float("nan"), main=-1.0, side=0.0)  # engines off
-        self.applied_seq = -1  # sequence number of the input the last step applied
         self.episode: EpisodeHandle | None = None
-        self.obs = np.zeros(9, dtype=np.float32)
         self.t = 0
         self.total_return = 0.0
         self.interventions = 0
@@ -116,19 +117,33 @@ class GameSession:
         if inp.seq >= self.input.seq:
             self.input = inp
 
+    def step_in(self) -> tuple[StepIn, PilotInput]:
+        """This tick's step for the simulator, with the input it applies (read once: a newer one
+        may arrive while the tick computes and belongs to the next step)."""
+        inp = self.input
+        return StepIn(self.key, inp.main, inp.side, inp.seq, inp.client_ts), inp
+
     # -- episodes --------------------------------------------------------------------------------
     @property
     def episode_open(self) -> bool:
         return self.episode is not None
 
-    def start_episode(self, now: float) -> None:
-        """Reset the env for episode ``completed`` of the block and queue its row."""
-        spec = self.spec
+    @property
+    def episode_seed(self) -> int:
         # Episode i always uses seed + i, so a restarted (after abort) episode has the same pad and
         # terrain: the block's planned episodes stay the same whatever the connection did.
-        seed = int(spec.seed + self.completed)
-        obs, info = self.env.reset(seed=seed)
-        self.obs = obs
+        return int(self.spec.seed + self.completed)
+
+    def start_episode(self) -> None:
+        """Ask for the env's reset for episode ``completed`` (the hub sends it with the next tick)."""
+        self.phase = Phase.RESETTING
+
+    def reset_in(self) -> ResetIn:
+        return ResetIn(self.key, self.episode_seed, self.sim_spec)
+
+    def on_reset(self, out: ResetOut, now: float) -> None:
+        """The env is reset: queue the episode's row, send the episode and its first frame, count down."""
+        spec = self.spec
         self.t = 0
         self.total_return = 0.0
         self.interventions = 0
@@ -143,8 +158,8 @@ class GameSession:
             mode=spec.mode,
             gamma=float(spec.gamma) if spec.mode != "pilot" else None,
             goal_space=spec.goal_space if spec.mode == "ida" else None,
-            seed=seed,
-            pad_x=float(info["pad_x"]),
+            seed=self.episode_seed,
+            pad_x=out.pad_x,
             steps=0,
             interventions=0,
             started_at=_now(),
@@ -152,7 +167,7 @@ class GameSession:
         self.writer.submit(_insert_episode(handle, fields))
         self.phase = Phase.COUNTDOWN
         self.phase_until = now + spec.countdown_s
-        env = self.env
+        x1, x2, y = out.helipad
         self.send(
             {
                 "type": "episode",
@@ -162,14 +177,11 @@ class GameSession:
                 "step_limit": spec.step_limit,
                 "steps_per_second": spec.steps_per_second,
                 "world": {"w": W, "h": H},
-                "terrain": {
-                    "x": [round(CHUNK_W * i, 4) for i in range(N_CHUNKS)],
-                    "y": [round(float(v), 4) for v in env.terrain_y],
-                },
-                "pad": {"x1": env.helipad_x1, "x2": env.helipad_x2, "y": env.helipad_y},
+                "terrain": {"x": [round(CHUNK_W * i, 4) for i in range(N_CHUNKS)], "y": out.terrain_y},
+                "pad": {"x1": x1, "x2": x2, "y": y},
             }
         )
-        self.send(self.frame(0.0, 0.0, False))
+        self.send(json.loads(out.frame_json))
 
     def begin_playing(self, now: float) -> None:
         self.phase = Phase.PLAYING
@@ -179,82 +191,19 @@ class GameSession:
     def next_due(self) -> float:
         return self.tick_no * self.period
 
-    def frame(self, main: float, side: float, intervened: bool) -> dict:
-        """The frame message for the env's current state and the executed action."""
-        return json.loads(self.frame_json(main, side, intervened))
+    def on_step(self, out: StepOut) -> StepResult:
+        """Account for one step the simulator ran: returns the Step row, the frame and the outcome.
 
-    def frame_json(self, main: float, side: float, intervened: bool) -> str:
-        """The frame message as JSON text, formatted directly: it is built 50 times a second per
-        session on the tick's critical path, where dict + round + json.dumps cost twice as much."""
-        lander = self.env.lander
-        p = lander.position
-        l0, l1 = self.env.legs
-        p0, p1 = l0.position, l1.position
-        o = self.obs
-        text = _FRAME % (
-            self.t, self.applied_seq, p.x, p.y, lander.angle,
-            p0.x, p0.y, l0.angle, "true" if l0.ground_contact else "false",
-            p1.x, p1.y, l1.angle, "true" if l1.ground_contact else "false",
-            # mirrors gymnasium's engine logic: main fires above 0 at 50-100 % power
-            (min(main, 1.0) + 1.0) * 0.5 if main > 0.0 else 0.0,
-            # a[1] < -0.5 pushes the lander left (checked in tests/test_game_physics.py)
-            -1 if side < -0.5 else 1 if side > 0.5 else 0,
-            (self.spec.step_limit - self.t) * self.period,
-            o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8],
-        )
-        if self.spec.show_interventions:
-            return text + (',"intervened":true}' if intervened else ',"intervened":false}')
-        return text + "}"
-
-    def step(
-        self,
-        executed: np.ndarray,
-        copilot: np.ndarray,
-        intervened: bool,
-        advantage: float,
-        server_ts: float,
-        inp: PilotInput,
-    ) -> StepResult:
-        """Step the env with the executed action; returns the Step row, the frame and the outcome if it ended.
-
-        ``inp`` is the input the decision used (read once at the tick's start: a newer one may arrive
-        on the event loop meanwhile and belongs to the next step).
-
-        Pure computation (the hub runs it off the event loop): the hub then queues the row, sends
-        the frame and calls `end_episode`, so the row is written before the episode closes.
+        The hub then queues the row, sends the frame and calls `end_episode`, so the row is written
+        before the episode closes.
         """
-        o = self.obs.tolist()  # the observation the decision was made on
-        main, side = float(executed[0]), float(executed[1])
-        obs, reward, terminated, truncated, info = self.env.step(executed)
-        c_main, c_side = float(copilot[0]), float(copilot[1])
-        has_copilot = not math.isnan(c_main)
-        reward = float(reward)
-        row = {
-            "t": self.t,
-            "obs_x": o[0], "obs_y": o[1], "obs_vx": o[2], "obs_vy": o[3], "obs_angle": o[4],
-            "obs_angular_vel": o[5], "obs_leg_left": o[6], "obs_leg_right": o[7], "obs_goal": o[8],
-            "pilot_main": inp.main,
-            "pilot_side": inp.side,
-            "copilot_main": c_main if has_copilot else None,
-            "copilot_side": c_side if has_copilot else None,
-            "exec_main": main,
-            "exec_side": side,
-            "intervened": intervened,
-            "advantage": None if math.isnan(advantage) else advantage,
-            "reward": reward,
-            "input_seq": inp.seq if inp.seq >= 0 else None,  # -1: nothing received yet (engines off)
-            "client_ts": inp.client_ts if inp.seq >= 0 else None,
-            "server_ts": server_ts,
-        }
-        self.obs = obs
-        self.applied_seq = inp.seq
+        row = dict(zip(STEP_FIELDS, out.row, strict=True))
         self.t += 1
         self.steps_done += 1
-        self.total_return += reward
-        self.interventions += intervened
+        self.total_return += out.reward
+        self.interventions += out.intervened
         self.tick_no += 1
-        return StepResult(row=row, frame_json=self.frame_json(main, side, intervened),
-                          outcome=info["outcome"] if terminated or truncated else None)
+        return StepResult(row=row, frame_json=out.frame_json, outcome=out.outcome)
 
     def end_episode(self, outcome: str, now: float) -> None:
         """Close the open episode with its outcome; then the outcome display or the block's end."""

@@ -1,0 +1,323 @@
+"""The tick's computation: every session's env, the batched decision, frames and step rows.
+
+A `Simulator` owns one `GoalLunarLander` per game session and the controller. The hub sends it one
+`TickRequest` per tick (sessions to reset, sessions to step with the input each applies, sessions
+gone) and gets one `TickReply` back. It runs either
+
+- in the inference worker process (`SimulatorProcess`, the default ``IDA_STUDY_INFERENCE=process``):
+  physics and inference then run beside the server's event loop instead of sharing its interpreter
+  lock, which is what lets 50 IDA sessions keep 50 steps/s on two cores (docs/results/load.md); or
+- in the server process, on the tick's worker thread (`ThreadSimulator`, ``thread``), for tests
+  and debugging, or when a controller object is handed to the app directly.
+
+Everything it returns is plain data: the episode message's fields at a reset, and per step the
+frame already encoded as JSON and the Step row as a tuple in `STEP_FIELDS` order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from ida_study.control import torch_seed
+from ida_study.envs import GoalLunarLander
+
+if TYPE_CHECKING:
+    from ida_study.control import Controller
+
+# Step row columns, in the order of `StepOut.row` (the Step table's columns but episode_id).
+STEP_FIELDS = (
+    "t", "obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left", "obs_leg_right",
+    "obs_goal", "pilot_main", "pilot_side", "copilot_main", "copilot_side", "exec_main", "exec_side",
+    "intervened", "advantage", "reward", "input_seq", "client_ts", "server_ts",
+)
+
+# The frame message without its closing brace (see `frame_json`).
+_FRAME = (
+    '{"type":"frame","t":%d,"seq":%d,"lander":[%.4f,%.4f,%.4f],'
+    '"legs":[[%.4f,%.4f,%.4f,%s],[%.4f,%.4f,%.4f,%s]],"main":%.3f,"side":%d,"time_left":%.2f,'
+    '"obs":[%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f,%.5f]'
+)
+
+
+@dataclass(frozen=True, eq=False)
+class SimSpec:
+    """What the simulator needs of a session's block (constant for the session)."""
+
+    step_limit: int
+    steps_per_second: int
+    show_interventions: bool
+    mode: str
+    gamma: float
+    goals: np.ndarray
+
+
+@dataclass(frozen=True)
+class ResetIn:
+    key: int
+    seed: int
+    spec: SimSpec  # creates the session's env on its first reset
+
+
+@dataclass(frozen=True)
+class StepIn:
+    key: int
+    main: float  # the pilot's input (already validated and clipped)
+    side: float
+    seq: int  # -1: nothing received yet
+    client_ts: float
+
+
+@dataclass
+class TickRequest:
+    resets: list[ResetIn] = field(default_factory=list)
+    steps: list[StepIn] = field(default_factory=list)
+    closes: list[int] = field(default_factory=list)
+    seed: int | None = None  # the decision's torch seed
+
+
+@dataclass(frozen=True)
+class ResetOut:
+    pad_x: float
+    terrain_y: list[float]
+    helipad: tuple[float, float, float]  # x1, x2, y
+    frame_json: str  # the frame at t = 0
+
+
+@dataclass(frozen=True)
+class StepOut:
+    row: tuple  # the Step row, in STEP_FIELDS order
+    frame_json: str
+    outcome: str | None  # set when the episode ended with this step
+    reward: float
+    intervened: bool
+
+
+@dataclass
+class TickReply:
+    resets: list[ResetOut | BaseException]
+    steps: list[StepOut | BaseException]
+    decide_s: float = 0.0  # wall time of the batched decision
+    compute_s: float = 0.0  # wall time of the whole request
+
+
+class _Session:
+    __slots__ = ("spec", "env", "obs", "t", "applied_seq", "period")
+
+    def __init__(self, spec: SimSpec) -> None:
+        self.spec = spec
+        self.env = GoalLunarLander(max_episode_steps=spec.step_limit)
+        self.obs = np.zeros(9, dtype=np.float32)
+        self.t = 0
+        self.applied_seq = -1
+        self.period = 1.0 / spec.steps_per_second
+
+
+class UnknownSession(KeyError):
+    """A step for a session the simulator has no env for (e.g. after the worker restarted)."""
+
+
+class Simulator:
+    """Envs of every session plus the controller; `handle` computes one tick."""
+
+    def __init__(self, controller: Controller | None) -> None:
+        self.controller = controller
+        self.sessions: dict[int, _Session] = {}
+
+    def handle(self, req: TickRequest) -> TickReply:
+        t0 = time.perf_counter()
+        for key in req.closes:
+            self.sessions.pop(key, None)
+        resets = [self._reset(r) for r in req.resets]
+        steps, decide_s = self._steps(req.steps, req.seed)
+        return TickReply(resets, steps, decide_s, time.perf_counter() - t0)
+
+    # -- resets ----------------------------------------------------------------------------------
+    def _reset(self, r: ResetIn) -> ResetOut | BaseException:
+        try:
+            st = self.sessions.get(r.key)
+            if st is None:
+                st = self.sessions[r.key] = _Session(r.spec)
+            obs, info = st.env.reset(seed=r.seed)
+            st.obs, st.t = obs, 0
+            env = st.env
+            return ResetOut(pad_x=float(info["pad_x"]), terrain_y=[round(float(v), 4) for v in env.terrain_y],
+                            helipad=(env.helipad_x1, env.helipad_x2, env.helipad_y),
+                            frame_json=frame_json(st, 0.0, 0.0, False))
+        except Exception as exc:  # one broken session must not take the others down
+            return exc
+
+    # -- steps -----------------------------------------------------------------------------------
+    def _steps(self, steps: list[StepIn], seed: int | None) -> tuple[list[StepOut | BaseException], float]:
+        if not steps:
+            return [], 0.0
+        sessions = [self.sessions.get(s.key) for s in steps]
+        n = len(steps)
+        pilot = np.array([(s.main, s.side) for s in steps], dtype=np.float32)
+        executed = pilot.copy()
+        copilot = np.full_like(pilot, np.nan)
+        intervened = np.zeros(n, dtype=bool)
+        advantage = np.full(n, np.nan, dtype=np.float32)
+        # Pilot-mode rows need no inference; all assisted rows share one batched decision.
+        assisted = [i for i, st in enumerate(sessions) if st is not None and st.spec.mode != "pilot"]
+        failed: BaseException | None = None
+        t_decide = time.perf_counter()
+        if assisted:
+            try:
+                if self.controller is None:
+                    raise RuntimeError("no controller is loaded, so assisted modes cannot run")
+                sts = [sessions[i] for i in assisted]
+                dec = self.controller.decide(np.stack([st.obs for st in sts]), pilot[assisted],
+                                             [st.spec.mode for st in sts], [st.spec.gamma for st in sts],
+                                             [st.spec.goals for st in sts], seed=seed)
+                executed[assisted] = dec.executed
+                copilot[assisted] = dec.copilot
+                intervened[assisted] = dec.intervened
+                advantage[assisted] = dec.advantage
+            except Exception as exc:  # the assisted sessions stop; pilot-mode ones step on
+                failed = exc
+        decide_s = time.perf_counter() - t_decide
+        server_ts = time.time()
+        out: list[StepOut | BaseException] = []
+        for i, (s, st) in enumerate(zip(steps, sessions, strict=True)):
+            if st is None:
+                out.append(UnknownSession(f"no env for session {s.key}"))
+            elif failed is not None and st.spec.mode != "pilot":
+                out.append(failed)
+            else:
+                try:
+                    out.append(_step(st, s, executed[i], copilot[i], bool(intervened[i]), float(advantage[i]),
+                                     server_ts))
+                except Exception as exc:
+                    out.append(exc)
+        return out, decide_s
+
+
+def _step(st: _Session, inp: StepIn, executed: np.ndarray, copilot: np.ndarray, intervened: bool,
+          advantage: float, server_ts: float) -> StepOut:
+    o = st.obs.tolist()  # the observation the decision was made on
+    main, side = float(executed[0]), float(executed[1])
+    obs, reward, terminated, truncated, info = st.env.step(executed)
+    c_main, c_side = float(copilot[0]), float(copilot[1])
+    has_copilot = not math.isnan(c_main)
+    reward = float(reward)
+    received = inp.seq >= 0  # -1: nothing received yet (engines off)
+    row = (
+        st.t, *o, inp.main, inp.side,
+        c_main if has_copilot else None, c_side if has_copilot else None,
+        main, side, intervened, None if math.isnan(advantage) else advantage, reward,
+        inp.seq if received else None, inp.client_ts if received else None, server_ts,
+    )
+    st.obs = obs
+    st.applied_seq = inp.seq
+    st.t += 1
+    return StepOut(row=row, frame_json=frame_json(st, main, side, intervened),
+                   outcome=info["outcome"] if terminated or truncated else None, reward=reward,
+                   intervened=intervened)
+
+
+def frame_json(st: _Session, main: float, side: float, intervened: bool) -> str:
+    """The frame message for the env's current state and the executed action, as JSON text,
+    formatted directly: it is built 50 times a second per session on the tick's critical path,
+    where dict + round + json.dumps cost twice as much."""
+    env = st.env
+    lander = env.lander
+    p = lander.position
+    l0, l1 = env.legs
+    p0, p1 = l0.position, l1.position
+    o = st.obs
+    text = _FRAME % (
+        st.t, st.applied_seq, p.x, p.y, lander.angle,
+        p0.x, p0.y, l0.angle, "true" if l0.ground_contact else "false",
+        p1.x, p1.y, l1.angle, "true" if l1.ground_contact else "false",
+        # mirrors gymnasium's engine logic: main fires above 0 at 50-100 % power
+        (min(main, 1.0) + 1.0) * 0.5 if main > 0.0 else 0.0,
+        # a[1] < -0.5 pushes the lander left (checked in tests/test_game_physics.py)
+        -1 if side < -0.5 else 1 if side > 0.5 else 0,
+        (st.spec.step_limit - st.t) * st.period,
+        o[0], o[1], o[2], o[3], o[4], o[5], o[6], o[7], o[8],
+    )
+    if st.spec.show_interventions:
+        return text + (',"intervened":true}' if intervened else ',"intervened":false}')
+    return text + "}"
+
+
+# -- where it runs ---------------------------------------------------------------------------------
+class Simulation(Protocol):
+    """Where the hub's `Simulator` runs: `ThreadSimulator` or `SimulatorProcess`."""
+
+    has_controller: bool  # False: only pilot-mode blocks can run
+
+    async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply: ...
+
+    def close(self) -> None: ...
+
+
+class ThreadSimulator:
+    """A `Simulator` in the server process, computed on one worker thread (torch releases the GIL)."""
+
+    def __init__(self, controller: Controller | None) -> None:
+        self.sim = Simulator(controller)
+        self.has_controller = controller is not None
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ida-game-tick")
+
+    async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
+        req.seed = torch_seed(rng)
+        return await asyncio.get_running_loop().run_in_executor(self._pool, self.sim.handle, req)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)  # a tick still computing finishes first
+
+
+def simulator_on_weights(weights_dir: str | None = None, q_reduce: str = "min") -> Simulator:
+    """The inference worker's object: a `Simulator` on the given (default: shipped) weights."""
+    from ida_study.control import load_controller
+
+    return Simulator(load_controller(weights_dir, q_reduce))
+
+
+def pilot_only_simulator() -> Simulator:
+    return Simulator(None)
+
+
+class SimulatorProcess:
+    """A `Simulator` in the inference worker process (`ida_study.inference.WorkerProcess`).
+
+    If the worker dies, `run` raises `InferenceError`; every session's env died with it, and the next
+    request starts a fresh worker.
+    """
+
+    def __init__(self, worker, has_controller: bool) -> None:
+        self.worker = worker
+        self.has_controller = has_controller
+
+    async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
+        req.seed = torch_seed(rng)
+        return await self.worker.call_async("handle", req)
+
+    def close(self) -> None:
+        self.worker.close()
+
+    @property
+    def pid(self) -> int | None:
+        return self.worker.pid
+
+
+def open_simulator_process(weights_dir: str | Path | None = None, *, torch_threads: int = 1,
+                           with_controller: bool = True, q_reduce: str = "min") -> SimulatorProcess:
+    """Start the inference worker on the weights (FileNotFoundError when they are missing)."""
+    from ida_study.inference import WorkerProcess
+
+    if with_controller:
+        worker = WorkerProcess(simulator_on_weights, (None if weights_dir is None else str(weights_dir), q_reduce),
+                               torch_threads=torch_threads)
+    else:
+        worker = WorkerProcess(pilot_only_simulator, (), torch_threads=torch_threads)
+    return SimulatorProcess(worker.start(), with_controller)
