@@ -10,8 +10,12 @@ stepping, then measures for ``--seconds``:
 - achieved steps/s per session (frames each bot received, over the window),
 - the fraction of late ticks (a tick starting more than half a period after it was due),
 - p50 / p99 server tick time (batched decide + env steps + frames queued) and tick lateness,
-- server CPU time (all threads: loop, writer, inference) per session-step, as a ratio to one bare
-  env step timed in this process in the same run.
+- server CPU time (every thread of the server process: loop, websockets, writer; plus its inference
+  worker processes: envs and inference) per session-step, as a ratio to one bare env step timed in
+  this process in the same run.
+
+``--inference process --workers W`` serves as `ida-study serve` does (W worker processes);
+``--inference thread`` computes the simulator on a thread of the server process.
 
 The controller is the shipped one when its weights exist; otherwise the same networks at random
 init (inference cost depends on the architecture only), and the report says which.
@@ -66,22 +70,28 @@ def _random_simulator():
     return Simulator(_random_controller())
 
 
-def _simulation(inference: str, torch_threads: int):
-    """The server's simulation as `ida-study serve` runs it (a worker process or a thread)."""
-    from ida_study.app.game.sim import SimulatorProcess, ThreadSimulator, open_simulator_process
+def _simulation(inference: str, workers: int, torch_threads: int):
+    """The server's simulation as `ida-study serve` runs it (worker processes or a thread)."""
+    from ida_study.app.game.sim import (
+        ShardedSimulation,
+        SimulatorProcess,
+        ThreadSimulator,
+        open_simulator_process,
+    )
     from ida_study.inference import WorkerProcess
 
     if inference == "thread":
         controller, source = _controller()
         return ThreadSimulator(controller), source
     try:
-        return open_simulator_process(torch_threads=torch_threads), "shipped weights"
+        return open_simulator_process(workers=workers, torch_threads=torch_threads), "shipped weights"
     except FileNotFoundError:
-        worker = WorkerProcess(_random_simulator, torch_threads=torch_threads).start()
-        return SimulatorProcess(worker, True), "random-init networks of the shipped architecture"
+        procs = [WorkerProcess(_random_simulator, torch_threads=torch_threads).start() for _ in range(workers)]
+        return (ShardedSimulation([SimulatorProcess(p, True) for p in procs]),
+                "random-init networks of the shipped architecture")
 
 
-def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> None:
+def serve(db: str, port: int, sps: int, torch_threads: int, inference: str, workers: int) -> None:
     """The benchmark server: the real app, every participant in an endless IDA block."""
     import uvicorn
     from fastapi import FastAPI
@@ -99,14 +109,14 @@ def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> N
         def finish_block(self, session, participant):  # never reached: the block is endless
             raise AssertionError("benchmark blocks do not end")
 
-    sim, source = _simulation(inference, torch_threads)
+    sim, source = _simulation(inference, workers, torch_threads)
     app: FastAPI = create_app(Settings(db=db, torch_threads=torch_threads, inference=inference), controller=sim,
                               blocks=Blocks(), study=False, outcome_s=0.0)
 
     @app.get("/bench/stats")
     def stats(reset: bool = False) -> dict:
         hub = app.state.hub
-        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "worker_cpu_s": _cpu_of(getattr(sim, "pid", None)),
+        out = {**hub.stats.summary(), "cpu_s": time.process_time(), "worker_cpu_s": sum(_cpu_of(pid) for pid in getattr(sim, "pids", [])),
                "controller": source,
                "sessions": len(hub.clients), "rows_written": hub.writer.rows_written, "writer_errors": hub.writer.errors}
         if reset:
@@ -116,10 +126,8 @@ def serve(db: str, port: int, sps: int, torch_threads: int, inference: str) -> N
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", **UVICORN_WS_OPTIONS)
 
 
-def _cpu_of(pid: int | None) -> float:
-    """User + system CPU seconds of process ``pid`` so far (0 for None)."""
-    if pid is None:
-        return 0.0
+def _cpu_of(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -255,14 +263,14 @@ async def _measure(base: str, ws_base: str, tokens: list[str], seconds: float, e
             "load_avg_1min": os.getloadavg()[0]}
 
 
-def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str) -> dict:
+def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str, workers: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="ida-load-") as tmp:
         db = f"sqlite:///{Path(tmp) / 'load.db'}"
         tokens = _participants(db, n)
         port = _free_port()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         proc = subprocess.Popen([sys.executable, __file__, "--serve", "--db", db, "--port", str(port), "--sps", str(sps),
-                                 "--torch-threads", str(torch_threads), "--inference", inference], env=env)
+                                 "--torch-threads", str(torch_threads), "--inference", inference, "--workers", str(workers)], env=env)
         try:
             base = f"http://127.0.0.1:{port}"
             _wait_up(base, proc)
@@ -297,6 +305,9 @@ def main() -> int:
     ap.add_argument("--inference", nargs="+", choices=["process", "thread"], default=["process"],
                     help="where the server runs the simulator: envs and inference (IDA_STUDY_INFERENCE; one "
                     "run per value and --n)")
+    ap.add_argument("--workers", type=int, nargs="+", default=[2],
+                    help="inference worker processes with --inference process (IDA_STUDY_INFERENCE_WORKERS; "
+                    "one run per value)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
     ap.add_argument("--tick-profile", action="store_true",
                     help="instead: CPU per tick of the hub's computation for each --n, in-process (no sockets)")
@@ -308,7 +319,7 @@ def main() -> int:
 
     torch.set_num_threads(1)
     if args.serve:
-        serve(args.db, args.port, args.sps, args.torch_threads, args.inference[0])
+        serve(args.db, args.port, args.sps, args.torch_threads, args.inference[0], args.workers[0])
         return 0
     if any(not 1 <= n <= 500 for n in args.n) or not 1 <= args.seconds <= 600:
         ap.error("--n must be within 1..500 and --seconds within 1..600")
@@ -320,15 +331,16 @@ def main() -> int:
     controller, source = _controller()  # the bots' expert (their surrogate pilots use its actor)
     env_step = bare_env_step_s()
     rows = []
-    for inference, n in [(i, n) for i in args.inference for n in args.n]:
-        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference)
+    configs = [(i, w) for i in args.inference for w in (args.workers if i == "process" else [0])]
+    for (inference, workers), n in [(c, n) for c in configs for n in args.n]:
+        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers)
         s0, s1 = r["start"], r["end"]
         steps = s1["session_steps"]
         worker_cpu = s1["worker_cpu_s"] - s0["worker_cpu_s"]
         cpu = s1["cpu_s"] - s0["cpu_s"] + worker_cpu
         rates = np.array(r["rates"])
         row = {
-            "inference": inference,
+            "inference": f"{workers} worker process{'es' if workers > 1 else ''}" if workers else "thread",
             "n": n,
             "rate_median": float(np.median(rates)),
             "rate_min": float(rates.min()),
@@ -405,12 +417,15 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
     lines += [
         "",
         "Late tick: started more than half a period (10 ms at 50 steps/s) after it was due. Tick time: "
-        "from the start of a tick to its frames being queued (one batched `Controller.decide` for all "
-        "sessions, the env steps, the step rows handed to the writer thread). Inference: `process` runs "
-        "the batched decision in a worker process (`IDA_STUDY_INFERENCE=process`, the default of `ida-study "
-        "serve`), `thread` on the tick's worker thread inside the server process. Server CPU per "
-        "session-step covers every thread of the server process (event loop, websockets, env steps, "
-        "SQLite writer) plus the inference worker; the cores column splits it. Input → frame: "
+        "from the start of a tick to its frames being queued (the simulator's request: one batched "
+        "`Controller.decide` per worker, the env steps; then the step rows handed to the writer "
+        "thread). Where the simulator "
+        "(every env, the batched decision, frames and rows) runs: `N worker processes` is "
+        "`IDA_STUDY_INFERENCE=process` with `IDA_STUDY_INFERENCE_WORKERS=N` (`ida-study serve`'s default "
+        "is 2), sessions spread over them, each making one batched decision per tick; `thread` is "
+        "`IDA_STUDY_INFERENCE=thread`, a worker thread inside the server process. Server CPU per "
+        "session-step covers every thread of the server process (event loop, websockets, SQLite writer) "
+        "plus its worker processes; the cores column splits it. Input → frame: "
         "from a bot sending an input to it receiving the first frame that applied it (over the whole run, "
         "loopback, so this is the server's share of a participant's input lag); bots CPU is the "
         "benchmark process running all bots. Load avg: the machine's 1-minute load average at the end of "

@@ -248,7 +248,7 @@ class WorkerProcess:
         self._kill(proc, conn)
         if isinstance(exc, InferenceError):
             return exc
-        if isinstance(exc, EOFError):
+        if isinstance(exc, (EOFError, BrokenPipeError, ConnectionResetError)):
             return InferenceError(f"the worker process died (exit code {proc.exitcode}); "
                                   "the next call starts a new one")
         return InferenceError(f"the pipe to the worker process failed ({exc!r}); the next call starts a new one")

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # server/ida_study
@@ -32,3 +33,7 @@ class Settings(BaseSettings):
     # the server's interpreter free for sockets, physics and the database; docs/results/load.md), or
     # "thread", inside the server process (one process to debug; fine for a handful of sessions).
     inference: Literal["process", "thread"] = "process"
+    # Inference worker processes (with "process"): sessions are spread over them, each worker makes
+    # one batched decision per tick for its own sessions, and all compute at once. 2 suits this
+    # 2-core machine (docs/results/load.md); 1 batches every session in one decision.
+    inference_workers: int = Field(default=2, ge=1, le=16)

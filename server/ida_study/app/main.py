@@ -50,10 +50,12 @@ def open_simulation(settings: Settings, controller: Controller | Simulation | No
             ctrl = None
         return ThreadSimulator(ctrl), True
     try:
-        return open_simulator_process(settings.weights_dir, torch_threads=settings.torch_threads), True
+        return open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
+                                          torch_threads=settings.torch_threads), True
     except FileNotFoundError as exc:
         log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
-        return open_simulator_process(torch_threads=settings.torch_threads, with_controller=False), True
+        return open_simulator_process(workers=settings.inference_workers, torch_threads=settings.torch_threads,
+                                      with_controller=False), True
 
 
 def create_app(

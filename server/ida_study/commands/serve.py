@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
             if settings.inference == "process":
                 from ida_study.app.game.sim import open_simulator_process
 
-                controller = open_simulator_process(settings.weights_dir, torch_threads=settings.torch_threads)
+                controller = open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
+                                          torch_threads=settings.torch_threads)
             else:
                 from ida_study.control import load_controller
 

@@ -43,7 +43,6 @@ from ida_study.app.game.session import (
 from ida_study.app.game.sim import TickReply, TickRequest
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.models import Block, Participant
-from ida_study.inference import InferenceError
 from ida_study.study.blockspec import BlockSpec
 
 if TYPE_CHECKING:
@@ -249,17 +248,13 @@ class GameHub:
                     self._closes = []
                     self._in_tick = True
                     try:
-                        reply: TickReply | BaseException = await self.sim.run(req, self.rng)
-                    except InferenceError as exc:  # the worker died, and every env with it
-                        reply = exc
+                        # a dead worker answers each of its sessions with the error
+                        reply: TickReply = await self.sim.run(req, self.rng)
                     finally:
                         self._in_tick = False
-                    if isinstance(reply, BaseException):
-                        self._lost_simulator(reply)
-                    else:
-                        self._publish_resets(resets, reply.resets, time.monotonic())
-                        if due:
-                            self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
+                    self._publish_resets(resets, reply.resets, time.monotonic())
+                    if due:
+                        self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
                     wake = min([wake] + [s.next_due for s in due if s.phase is Phase.PLAYING])
             except Exception:  # never let one bad tick end the game for everyone
                 log.exception("game tick failed")
@@ -343,14 +338,6 @@ class GameHub:
         for s, outcome in ended:
             s.end_episode(outcome, now)
         stats.durations.append(time.perf_counter() - t0)
-
-    def _lost_simulator(self, exc: BaseException) -> None:
-        """The simulator's process died: every session's env is gone. Each connection is closed
-        with an error (its open episode stored as aborted); a reload resumes it on a fresh worker."""
-        log.error("the game's worker process failed; closing all %d game connections", len(self.clients),
-                  exc_info=exc)
-        for client in list(self.clients.values()):
-            self._fail(client.session, "the game hit an internal error; please reload the page")
 
     # -- connections -----------------------------------------------------------------------------
     async def serve(self, ws: WebSocket, token: str) -> None:

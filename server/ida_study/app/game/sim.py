@@ -4,9 +4,11 @@ A `Simulator` owns one `GoalLunarLander` per game session and the controller. Th
 `TickRequest` per tick (sessions to reset, sessions to step with the input each applies, sessions
 gone) and gets one `TickReply` back. It runs either
 
-- in the inference worker process (`SimulatorProcess`, the default ``IDA_STUDY_INFERENCE=process``):
-  physics and inference then run beside the server's event loop instead of sharing its interpreter
-  lock, which is what lets 50 IDA sessions keep 50 steps/s on two cores (docs/results/load.md); or
+- in inference worker processes (`ShardedSimulation` of `SimulatorProcess`, the default
+  ``IDA_STUDY_INFERENCE=process`` with ``IDA_STUDY_INFERENCE_WORKERS`` of them, sessions spread
+  over them by key): physics and inference then run beside the server's event loop instead of
+  sharing its interpreter lock, and on every core at once, which is what lets 50 IDA sessions keep
+  50 steps/s on two cores (docs/results/load.md); or
 - in the server process, on the tick's worker thread (`ThreadSimulator`, ``thread``), for tests
   and debugging, or when a controller object is handed to the app directly.
 
@@ -28,6 +30,7 @@ import numpy as np
 
 from ida_study.control import torch_seed
 from ida_study.envs import GoalLunarLander
+from ida_study.inference import InferenceError
 
 if TYPE_CHECKING:
     from ida_study.control import Controller
@@ -251,7 +254,7 @@ def frame_json(st: _Session, main: float, side: float, intervened: bool) -> str:
 
 # -- where it runs ---------------------------------------------------------------------------------
 class Simulation(Protocol):
-    """Where the hub's `Simulator` runs: `ThreadSimulator` or `SimulatorProcess`."""
+    """Where the hub's `Simulator` runs: `ThreadSimulator`, `SimulatorProcess` or `ShardedSimulation`."""
 
     has_controller: bool  # False: only pilot-mode blocks can run
 
@@ -288,10 +291,11 @@ def pilot_only_simulator() -> Simulator:
 
 
 class SimulatorProcess:
-    """A `Simulator` in the inference worker process (`ida_study.inference.WorkerProcess`).
+    """A `Simulator` in an inference worker process (`ida_study.inference.WorkerProcess`).
 
-    If the worker dies, `run` raises `InferenceError`; every session's env died with it, and the next
-    request starts a fresh worker.
+    If the worker dies, every env in it dies too: the sessions of that request get the error (the
+    hub closes their connections; a reload resumes them) and the next request starts a fresh worker,
+    which creates each remaining session's env again at its next reset.
     """
 
     def __init__(self, worker, has_controller: bool) -> None:
@@ -300,24 +304,79 @@ class SimulatorProcess:
 
     async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
         req.seed = torch_seed(rng)
-        return await self.worker.call_async("handle", req)
+        try:
+            return await self.worker.call_async("handle", req)
+        except InferenceError as exc:
+            return TickReply(resets=[exc] * len(req.resets), steps=[exc] * len(req.steps))
 
     def close(self) -> None:
         self.worker.close()
 
     @property
-    def pid(self) -> int | None:
-        return self.worker.pid
+    def pids(self) -> list[int]:
+        return [] if self.worker.pid is None else [self.worker.pid]
 
 
-def open_simulator_process(weights_dir: str | Path | None = None, *, torch_threads: int = 1,
-                           with_controller: bool = True, q_reduce: str = "min") -> SimulatorProcess:
-    """Start the inference worker on the weights (FileNotFoundError when they are missing)."""
+class ShardedSimulation:
+    """Sessions spread over several `SimulatorProcess` workers by key; one request to each per tick,
+    all in flight at once, so the tick's computation uses every core. Each worker makes one batched
+    decision for its own sessions."""
+
+    def __init__(self, shards: list[SimulatorProcess]) -> None:
+        if not shards:
+            raise ValueError("at least one worker is needed")
+        self.shards = shards
+        self.has_controller = all(s.has_controller for s in shards)
+
+    async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
+        n = len(self.shards)
+        t0 = time.perf_counter()
+        parts = [TickRequest() for _ in range(n)]
+        for r in req.resets:
+            parts[r.key % n].resets.append(r)
+        for st in req.steps:
+            parts[st.key % n].steps.append(st)
+        for key in req.closes:
+            parts[key % n].closes.append(key)
+        busy = [i for i, p in enumerate(parts) if p.resets or p.steps or p.closes]
+        replies = dict(zip(busy, await asyncio.gather(*(self.shards[i].run(parts[i], rng) for i in busy)),
+                           strict=True))
+        resets_it = {i: iter(r.resets) for i, r in replies.items()}
+        steps_it = {i: iter(r.steps) for i, r in replies.items()}
+        return TickReply(resets=[next(resets_it[r.key % n]) for r in req.resets],
+                         steps=[next(steps_it[st.key % n]) for st in req.steps],
+                         decide_s=max((r.decide_s for r in replies.values()), default=0.0),
+                         compute_s=time.perf_counter() - t0)
+
+    def close(self) -> None:
+        for shard in self.shards:
+            shard.close()
+
+    @property
+    def pids(self) -> list[int]:
+        return [pid for shard in self.shards for pid in shard.pids]
+
+
+def open_simulator_process(weights_dir: str | Path | None = None, *, workers: int = 1, torch_threads: int = 1,
+                           with_controller: bool = True, q_reduce: str = "min") -> ShardedSimulation:
+    """Start ``workers`` inference worker processes on the weights (FileNotFoundError when they are
+    missing); they start in parallel."""
+    from concurrent.futures import ThreadPoolExecutor as Pool
+
     from ida_study.inference import WorkerProcess
 
+    if not 1 <= workers <= 16:
+        raise ValueError(f"workers must be within 1..16, got {workers}")
     if with_controller:
-        worker = WorkerProcess(simulator_on_weights, (None if weights_dir is None else str(weights_dir), q_reduce),
-                               torch_threads=torch_threads)
+        factory, args = simulator_on_weights, (None if weights_dir is None else str(weights_dir), q_reduce)
     else:
-        worker = WorkerProcess(pilot_only_simulator, (), torch_threads=torch_threads)
-    return SimulatorProcess(worker.start(), with_controller)
+        factory, args = pilot_only_simulator, ()
+    procs = [WorkerProcess(factory, args, torch_threads=torch_threads) for _ in range(workers)]
+    with Pool(workers) as pool:
+        started = [pool.submit(p.start) for p in procs]
+        errors = [f.exception() for f in started]
+    if any(errors):
+        for p in procs:
+            p.close()
+        raise next(e for e in errors if e is not None)
+    return ShardedSimulation([SimulatorProcess(p, with_controller) for p in procs])

@@ -1,0 +1,147 @@
+"""The inference worker processes: `WorkerProcess` on its own, and the game served by them
+(`IDA_STUDY_INFERENCE=process`, the default of `ida-study serve`) over real websockets."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
+from ida_study.app.main import create_app
+from ida_study.app.models import Episode, Step
+from ida_study.inference import InferenceError, WorkerProcess
+from sqlalchemy import create_engine, func, select
+from sqlalchemy.orm import Session
+from starlette.websockets import WebSocketDisconnect
+from worker_support import Echo, missing_weights
+
+
+@pytest.fixture(scope="module")
+def worker():
+    with WorkerProcess(Echo, ("t",), timeout_s=20) as w:
+        yield w
+
+
+def test_calls_run_in_the_child_and_keep_its_state(worker):
+    assert worker.call("pid") == worker.pid != os.getpid()
+    _tag, n1, _ = worker.call("echo", 1)
+    assert worker.call("echo", {"a": [1, 2]}) == ("t", n1 + 1, {"a": [1, 2]})
+
+
+def test_async_calls_read_answers_longer_than_the_pipe_buffer(worker):
+    """The event loop makes the pipe non-blocking while it waits; a long answer must still arrive whole
+    (a 50-session tick's reply is larger than the 64 KiB pipe buffer)."""
+
+    async def go():
+        return [len(await worker.call_async("big", n)) for n in (10, 300_000, 2_000_000)]
+
+    assert asyncio.run(go()) == [10, 300_000, 2_000_000]
+    assert len(worker.call("big", 300_000)) == 300_000  # and the sync path after it
+
+
+def test_errors_in_a_call_come_back_with_their_type(worker):
+    with pytest.raises(ValueError, match="bad input 7"):
+        worker.call("fail", "bad input 7")
+
+    async def go():
+        await worker.call_async("fail", "async too")
+
+    with pytest.raises(ValueError, match="async too"):
+        asyncio.run(go())
+    assert worker.call("echo", "still fine")[2] == "still fine"
+
+
+def test_a_dead_child_raises_inference_error_and_the_next_call_starts_another():
+    with WorkerProcess(Echo, timeout_s=20) as w:
+        first = w.pid
+        with pytest.raises(InferenceError, match="died"):
+            w.call("die")
+        assert w.call("echo", 1) == ("echo", 1, 1)  # a fresh object in a fresh process
+        assert w.pid != first and w.restarts == 1
+        os.kill(w.pid, signal.SIGKILL)
+        time.sleep(0.2)
+
+        async def go():
+            return await w.call_async("echo", 2)
+
+        with pytest.raises(InferenceError, match="died"):
+            asyncio.run(go())
+        assert asyncio.run(go()) == ("echo", 1, 2) and w.restarts == 2
+
+
+def test_a_start_failure_is_the_childs_own_error_and_close_is_idempotent():
+    with pytest.raises(FileNotFoundError, match="/nowhere/expert.pt"):
+        WorkerProcess(missing_weights).start()
+    w = WorkerProcess(Echo).start()
+    pid = w.pid
+    w.close()
+    w.close()
+    with pytest.raises(InferenceError, match="closed"):
+        w.call("echo", 1)
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # the child is gone
+
+
+def _process_settings(tmp_path, workers: int):
+    return settings_for(tmp_path).model_copy(update={"inference": "process", "inference_workers": workers})
+
+
+def test_ida_sessions_on_two_worker_processes_store_every_step(tmp_path):
+    """The default serving set-up: the app opens the workers on the shipped weights itself; two
+    participants play an IDA episode each (their sessions land on different workers)."""
+    settings = _process_settings(tmp_path, 2)
+    (_a, token_a), (_b, token_b) = add_participants(settings.db, 2)
+    app = create_app(settings, blocks=FixedBlocks(spec("ida", step_limit=150)), study=False, outcome_s=0.0)
+    with TestClient(app) as client:
+        pids = app.state.hub.sim.pids
+        assert len(set(pids)) == 2 and os.getpid() not in pids
+        with client.websocket_connect(f"/ws/game/{token_a}") as wa, \
+                client.websocket_connect(f"/ws/game/{token_b}") as wb:
+            assert wa.receive_json()["type"] == "hello" and wb.receive_json()["type"] == "hello"
+            runs = [run_episode_over(wa, main=0.2), run_episode_over(wb, main=0.2)]
+            assert wa.receive_json()["type"] == "block_done" and wb.receive_json()["type"] == "block_done"
+    for pid in pids:  # the app's shutdown stopped the workers it started
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    with Session(create_engine(settings.db)) as s:
+        episodes = s.scalars(select(Episode).order_by(Episode.id)).all()
+        assert sorted(e.steps for e in episodes) == sorted(r["outcome"]["steps"] for r in runs)
+        for ep in episodes:
+            assert ep.mode == "ida" and ep.outcome != "aborted"
+            n = s.scalar(select(func.count()).select_from(Step).where(Step.episode_id == ep.id))
+            copilot = s.scalar(select(func.count()).select_from(Step)
+                               .where(Step.episode_id == ep.id, Step.copilot_main.is_not(None)))
+            assert n == copilot == ep.steps  # every step has the copilot's proposal and IA's verdict
+            assert ep.interventions == s.scalar(select(func.count()).select_from(Step).where(
+                Step.episode_id == ep.id, Step.intervened.is_(True)))
+
+
+def test_a_worker_killed_mid_episode_closes_its_sessions_and_a_reconnect_finishes(tmp_path):
+    settings = _process_settings(tmp_path, 1)
+    (pid, token), = add_participants(settings.db, 1)
+    app = create_app(settings, blocks=FixedBlocks(spec("ida", step_limit=400, steps_per_second=50)), study=False,
+                     outcome_s=0.0)
+    with TestClient(app) as client:
+        with client.websocket_connect(f"/ws/game/{token}") as ws:
+            assert ws.receive_json()["type"] == "hello"
+            frames = 0
+            while frames < 5:
+                frames += ws.receive_json()["type"] == "frame"
+            os.kill(app.state.hub.sim.pids[0], signal.SIGKILL)
+            msgs = []
+            with pytest.raises(WebSocketDisconnect) as closed:
+                while True:
+                    msgs.append(ws.receive_json())
+            assert closed.value.code == 1011
+            assert msgs[-1]["type"] == "error" and "reload" in msgs[-1]["detail"]
+        with client.websocket_connect(f"/ws/game/{token}") as ws:  # a fresh worker serves the reload
+            hello = ws.receive_json()
+            assert hello["aborted"] == 1
+            assert run_episode_over(ws, main=0.2)["outcome"]["completed"] == 1
+    with Session(create_engine(settings.db)) as s:
+        outcomes = [e.outcome for e in s.scalars(select(Episode).order_by(Episode.id))]
+        assert outcomes[0] == "aborted" and outcomes[1] != "aborted" and len(outcomes) == 2
