@@ -402,7 +402,7 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         "",
         "| inference | sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms "
         "| p99 lateness ms | mean batch | input → frame ms p50 / p99 | server CPU / session-step "
-        "| ratio to bare env step | CPU cores: server / inference worker / bots | load avg |",
+        "| ratio to bare env step | CPU cores: server / inference workers / bots | load avg |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:

@@ -64,9 +64,29 @@ def test_serve_prints_links_that_work(tmp_path):
         assert httpx.get(f"http://127.0.0.1:{port}/static/game.js").status_code == 200
         admin = httpx.get(f"http://127.0.0.1:{port}/api/admin/overview", headers={"Authorization": f"Bearer {token}"})
         assert admin.status_code == 200, admin.text
+        workers = _children(proc.pid)
+        assert len(workers) == 2  # the game's inference worker processes (IDA_STUDY_INFERENCE_WORKERS)
     finally:
         proc.terminate()
         proc.wait(30)
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()], "worker processes outlived the server"
+
+
+def _children(pid: int) -> list[int]:
+    """Live worker processes (multiprocessing's spawned children) of ``pid``, from Linux /proc."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z" and b"spawn_main" in cmdline:
+            out.append(int(stat.parent.name))
+    return out
 
 
 def test_serve_refuses_an_assisted_protocol_without_weights(tmp_path):

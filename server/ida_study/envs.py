@@ -196,33 +196,32 @@ class GoalLunarLander(ll.LunarLander):
             dtype=np.float32,
         )
 
-    def _shaping(self, obs: np.ndarray) -> float:
-        dx = obs[0] - self.goal_x
-        return float(
-            -100 * math.hypot(dx, obs[1])
-            - 100 * math.hypot(obs[2], obs[3])
-            - 100 * abs(obs[4])
-            + 10 * obs[6]
-            + 10 * obs[7]
-        )
+    def _shaping(self, obs: np.ndarray | list[float]) -> float:
+        # On Python floats (the observation's float32 values, exactly): numpy scalar arithmetic
+        # costs several times more, and this runs every step of every live session.
+        x, y, vx, vy, angle, _w, leg0, leg1 = (obs.tolist() if isinstance(obs, np.ndarray) else obs)[:8]
+        return (-100 * math.hypot(x - self.goal_x, y) - 100 * math.hypot(vx, vy) - 100 * abs(angle)
+                + 10 * leg0 + 10 * leg1)
 
     def step(self, action):
         if self._resetting:  # the parent's reset steps once through here: pass it through
             return super().step(action)
-        action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
-        super().step(action)  # physics; its reward and termination are recomputed below
+        action = np.asarray(action, dtype=np.float32)
+        super().step(action)  # physics (it clips the action to [-1, 1]); reward and termination below
         self.elapsed_steps += 1
         obs = self._observe()
+        o = obs.tolist()
 
-        shaping = self._shaping(obs)
+        shaping = self._shaping(o)
         reward = shaping - self._prev_shaping
         self._prev_shaping = shaping
-        main = (np.clip(action[0], 0.0, 1.0) + 1.0) * 0.5 if action[0] > 0 else 0.0
-        side = np.clip(abs(action[1]), 0.5, 1.0) if abs(action[1]) > 0.5 else 0.0
+        a_main, a_side = (min(max(float(v), -1.0), 1.0) for v in action)
+        main = (a_main + 1.0) * 0.5 if a_main > 0 else 0.0  # fuel as the engines burn it: main 50-100 %
+        side = abs(a_side) if abs(a_side) > 0.5 else 0.0
         reward -= 0.30 * main + 0.03 * side
 
         outcome = None
-        if self.game_over or abs(obs[0]) >= 1.0:
+        if self.game_over or abs(o[0]) >= 1.0:
             outcome, reward = CRASHED, CRASH_PENALTY
         elif not self.lander.awake:
             on_pad = self.helipad_x1 <= self.lander.position.x <= self.helipad_x2
