@@ -274,7 +274,9 @@ def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, infere
         try:
             base = f"http://127.0.0.1:{port}"
             _wait_up(base, proc)
-            out = asyncio.run(_measure(base, f"ws://127.0.0.1:{port}", tokens, seconds, expert))
+            from ida_study.bots import run
+
+            out = run(_measure(base, f"ws://127.0.0.1:{port}", tokens, seconds, expert))  # uvloop, as the server
         finally:
             proc.terminate()
             proc.wait(60)
@@ -308,6 +310,8 @@ def main() -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[2],
                     help="inference worker processes with --inference process (IDA_STUDY_INFERENCE_WORKERS; "
                     "one run per value)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each configuration, one after another "
+                    "(the machine's speed drifts between runs: repeats show the spread)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
     ap.add_argument("--tick-profile", action="store_true",
                     help="instead: CPU per tick of the hub's computation for each --n, in-process (no sockets)")
@@ -321,8 +325,8 @@ def main() -> int:
     if args.serve:
         serve(args.db, args.port, args.sps, args.torch_threads, args.inference[0], args.workers[0])
         return 0
-    if any(not 1 <= n <= 500 for n in args.n) or not 1 <= args.seconds <= 600:
-        ap.error("--n must be within 1..500 and --seconds within 1..600")
+    if any(not 1 <= n <= 500 for n in args.n) or not 1 <= args.seconds <= 600 or not 1 <= args.repeat <= 20:
+        ap.error("--n must be within 1..500, --seconds within 1..600 and --repeat within 1..20")
     if args.tick_profile:
         for n in args.n:
             print(json.dumps(tick_profile(n)), flush=True)
@@ -332,7 +336,8 @@ def main() -> int:
     env_step = bare_env_step_s()
     rows = []
     configs = [(i, w) for i in args.inference for w in (args.workers if i == "process" else [0])]
-    for (inference, workers), n in [(c, n) for c in configs for n in args.n]:
+    runs = [(c, n, k) for c in configs for n in args.n for k in range(1, args.repeat + 1)]
+    for (inference, workers), n, run_no in runs:
         r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers)
         s0, s1 = r["start"], r["end"]
         steps = s1["session_steps"]
@@ -340,6 +345,7 @@ def main() -> int:
         cpu = s1["cpu_s"] - s0["cpu_s"] + worker_cpu
         rates = np.array(r["rates"])
         row = {
+            "run": run_no,
             "inference": f"{workers} worker process{'es' if workers > 1 else ''}" if workers else "thread",
             "n": n,
             "rate_median": float(np.median(rates)),
@@ -400,14 +406,14 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         f"surrogate pilot bot on a real websocket, every step written to SQLite. Window: {args.seconds:g} s "
         f"per row after all sessions run. Bare env step: {meta['bare_env_step_us']:.1f} µs CPU.",
         "",
-        "| inference | sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms "
+        "| run | inference | sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms "
         "| p99 lateness ms | mean batch | input → frame ms p50 / p99 | server CPU / session-step "
         "| ratio to bare env step | CPU cores: server / inference workers / bots | load avg |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['inference']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} | {100 * (r['late_fraction'] or 0):.2f} % "
+            f"| {r['run']} | {r['inference']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} | {100 * (r['late_fraction'] or 0):.2f} % "
             f"({r['ticks']} ticks) | {r['tick_ms_p50']:.2f} / {r['tick_ms_p99']:.2f} | {r['lateness_ms_p99']:.2f} "
             f"| {r['batch_mean']:.1f} | {r['input_latency_ms_p50']:.1f} / {r['input_latency_ms_p99']:.1f} "
             f"| {r['cpu_per_step_us']:.0f} µs | {r['cpu_ratio']:.1f}× "

@@ -205,6 +205,16 @@ async def play_block(
     raise BotError("the block did not finish")
 
 
+def run(coro):
+    """Run the bots' coroutine on uvloop where it is installed (it comes with uvicorn[standard]): many
+    bots on one event loop spend much of their CPU in the loop itself; else on asyncio's loop."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
 def _bot_link(link_url: str, bot_id: str) -> str:
     """Fill the recruiting-site placeholder (e.g. {{%PROLIFIC_PID%}}) of an open link with the bot's id."""
     parts = urlsplit(link_url)

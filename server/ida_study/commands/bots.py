@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import sys
 from collections import Counter
@@ -39,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the bots; exit 0 when every bot completed the study."""
     import torch
 
-    from ida_study.bots import run_bots
+    from ida_study.bots import run, run_bots
     from ida_study.expert import EXPERT_FILE, load_expert
 
     torch.set_num_threads(1)
@@ -48,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         print(f"ida-study bots: {exc}", file=sys.stderr)
         return 2
-    reports = asyncio.run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed))
+    reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed))
     outcomes = Counter(o for r in reports for b in r.blocks for o in b.outcomes)
     for r in reports:
         if args.json:
