@@ -5,9 +5,12 @@ at the same steps-per-second share one tick grid, so they fall due together) and
 episode, and sends them to the `Simulator` in ONE request: it resets those envs, makes ONE batched
 `Controller.decide` call for all assisted sessions of the tick with each one's latest input, and
 steps each env. Back on the loop, the hub queues the frames and the step rows and sleeps until the
-next due step. The simulator runs in the inference worker process by default
-(``IDA_STUDY_INFERENCE=process``: the loop serves sockets while it computes, on the other core), or
-on a worker thread of this process (``thread``). Rows go to the
+next due step. The simulator runs in inference worker processes by default
+(``IDA_STUDY_INFERENCE=process``: the loop serves sockets while they compute), or on a worker
+thread of this process (``thread``). Each worker is a *lane*: a session lives on lane key % lanes,
+each lane has at most one request in flight, and lane i's tick grid is offset by i / lanes of a
+period, so the workers' computations interleave with the other lanes' socket work instead of
+landing all at once. Rows go to the
 `GameWriter` thread; frames go to a per-connection outbox drained by its own task, so neither the
 database nor a slow client holds up a tick.
 
@@ -208,9 +211,13 @@ class GameHub:
         self._task: asyncio.Task | None = None
         self._wake = asyncio.Event()
         self._stopping = False
-        self._in_tick = False  # a tick's request is with the simulator
-        self._deferred: list[_Client] = []  # disconnects to complete once that tick is published
-        self._closes: list[int] = []  # simulator keys of sessions gone, sent with the next request
+        # Lanes: the simulator's independent workers (1 for a thread). Each lane's sessions tick on
+        # their own grid, offset by period / lanes, with at most one request in flight per lane.
+        self.lanes = max(1, int(getattr(sim, "lanes", 1)))
+        self._busy: set[int] = set()  # lanes with a request in flight
+        self._ticks: set[asyncio.Task] = set()
+        self._deferred: dict[int, list[_Client]] = {}  # per lane: disconnects to finish once its tick is published
+        self._closes: dict[int, list[int]] = {}  # per lane: simulator keys of sessions gone, for the next request
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -229,7 +236,8 @@ class GameHub:
                 with contextlib.suppress(asyncio.CancelledError):
                     await self._task
             self._task = None
-        self._in_tick = False
+        if self._ticks:  # ticks in flight are published first
+            await asyncio.wait(self._ticks, timeout=15.0)
         for client in list(self.clients.values()):
             client.outbox.close(1001, "server shutting down")
             self._detach(client, "server shut down")
@@ -237,32 +245,23 @@ class GameHub:
     # -- the tick loop ---------------------------------------------------------------------------
     async def _run(self) -> None:
         while not self._stopping:
+            wake = time.monotonic() + 0.05
             try:
                 now = time.monotonic()
-                due, resets, wake = self._advance(now)
-                if due or resets or self._closes:
-                    t0 = time.perf_counter()
-                    steps = [s.step_in() for s in due]
-                    req = TickRequest(resets=[s.reset_in() for s in resets], steps=[x for x, _ in steps],
-                                      closes=self._closes)
-                    self._closes = []
-                    self._in_tick = True
-                    try:
-                        # a dead worker answers each of its sessions with the error
-                        reply: TickReply = await self.sim.run(req, self.rng)
-                    finally:
-                        self._in_tick = False
-                    self._publish_resets(resets, reply.resets, time.monotonic())
-                    if due:
-                        self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
-                    wake = min([wake] + [s.next_due for s in due if s.phase is Phase.PLAYING])
-            except Exception:  # never let one bad tick end the game for everyone
-                log.exception("game tick failed")
+                lanes, wake = self._advance(now)
+                for lane, (due, resets) in lanes.items():
+                    closes = self._closes.pop(lane, [])
+                    if due or resets or closes:
+                        self._busy.add(lane)
+                        task = asyncio.get_running_loop().create_task(self._tick(lane, due, resets, closes, now))
+                        self._ticks.add(task)
+                        task.add_done_callback(self._ticks.discard)
+                for lane in list(self._closes):  # closes for a lane with nothing else to do right now
+                    if lane not in self._busy and self._closes[lane]:
+                        wake = now
+            except Exception:  # never let one bad pass end the game for everyone
+                log.exception("game tick scheduling failed")
                 wake = time.monotonic() + 0.01
-            finally:
-                for client in self._deferred:
-                    self._finish_detach(client)
-                self._deferred.clear()
             if self._stopping:
                 return
             delay = wake - time.monotonic()
@@ -273,28 +272,48 @@ class GameHub:
             else:
                 await asyncio.sleep(0)  # let sockets and other tasks run between ticks
 
-    def _advance(self, now: float) -> tuple[list[GameSession], list[GameSession], float]:
-        """Move sessions through countdown / outcome phases; returns the sessions due to step, those
-        to reset, and the next wake."""
-        due: list[GameSession] = []
-        resets: list[GameSession] = []
+    async def _tick(self, lane: int, due: list[GameSession], resets: list[GameSession], closes: list[int],
+                    now: float) -> None:
+        """One lane's tick: one request to its worker, then the frames, rows and episode messages."""
+        try:
+            t0 = time.perf_counter()
+            req = TickRequest(resets=[s.reset_in() for s in resets], steps=[s.step_in()[0] for s in due],
+                              closes=closes)
+            reply: TickReply = await self.sim.run(req, self.rng)  # a dead worker answers each session with the error
+            self._publish_resets(resets, reply.resets, time.monotonic())
+            if due:
+                self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
+        except Exception:  # never let one bad tick end the game for everyone
+            log.exception("game tick failed")
+        finally:
+            self._busy.discard(lane)
+            for client in self._deferred.pop(lane, []):
+                self._finish_detach(client)
+            self._wake.set()
+
+    def _advance(self, now: float) -> tuple[dict[int, tuple[list[GameSession], list[GameSession]]], float]:
+        """Move sessions through countdown / outcome phases; returns, per free lane, the sessions due
+        to step and those to reset, and the next wake."""
+        lanes: dict[int, tuple[list[GameSession], list[GameSession]]] = {}
         wake = now + 0.05
         for client in list(self.clients.values()):
             s = client.session
+            if s.lane in self._busy:
+                continue  # its lane's tick is in flight; it is looked at again when that one is done
             if s.phase is Phase.COUNTDOWN and now >= s.phase_until:
                 s.begin_playing(now)
             elif s.phase is Phase.OUTCOME and now >= s.phase_until:
                 s.start_episode()
             if s.phase is Phase.PLAYING:
                 if s.next_due <= now:
-                    due.append(s)
+                    lanes.setdefault(s.lane, ([], []))[0].append(s)
                 else:
                     wake = min(wake, s.next_due)
             elif s.phase is Phase.RESETTING:
-                resets.append(s)
+                lanes.setdefault(s.lane, ([], []))[1].append(s)
             elif s.phase in (Phase.COUNTDOWN, Phase.OUTCOME):
                 wake = min(wake, s.phase_until)
-        return due, resets, wake
+        return lanes, wake
 
     def _publish_resets(self, sessions: list[GameSession], outs: list, now: float) -> None:
         for s, out in zip(sessions, outs, strict=True):
@@ -367,6 +386,7 @@ class GameHub:
 
         session = GameSession(participant_id, spec, block_id, completed, self.writer, outbox.send, finish,
                               outcome_s=self.outcome_s)
+        session.set_lane(session.key % self.lanes, self.lanes)
         client = _Client(session, outbox, connection_id)
         self.clients[participant_id] = client
         sender = asyncio.get_running_loop().create_task(outbox.run())
@@ -484,15 +504,18 @@ class GameHub:
         client.reason = reason
         if self.clients.get(client.session.participant_id) is client:
             del self.clients[client.session.participant_id]
-        if self._in_tick:  # its env may be mid-step on the worker: finish after the tick is published
-            self._deferred.append(client)
+        lane = client.session.lane
+        if lane in self._busy:  # its lane's tick may hold its step: finish once that tick is published
+            self._deferred.setdefault(lane, []).append(client)
         else:
             self._finish_detach(client)
 
     def _finish_detach(self, client: _Client) -> None:
         if client.session.phase not in (Phase.FINISHING, Phase.DONE):
             client.session.abort_episode()
-        self._closes.append(client.session.key)  # the simulator drops its env with the next request
+        # the simulator drops its env with the lane's next request
+        self._closes.setdefault(client.session.lane, []).append(client.session.key)
+        self._wake.set()
         self.writer.submit(close_connection(client.connection_id, client.reason))
         log.info("participant %s disconnected: %s", client.session.participant_id, client.reason)
 

@@ -103,7 +103,9 @@ class GameSession:
                                 gamma=float(spec.gamma), goals=np.asarray(spec.goals, dtype=np.float32))
         self.phase = Phase.RESETTING
         self.phase_until = 0.0  # monotonic time the countdown / outcome display ends
-        self.tick_no = 0  # next step is due at tick_no * period (a grid shared by equal rates)
+        self.tick_no = 0  # next step is due at tick_no * period + offset (a grid shared by equal rates)
+        self.lane = 0  # the simulator worker this session's env lives on (see GameHub.lanes)
+        self.offset = 0.0  # its lane's phase on the tick grid
         self.input = PilotInput(seq=-1, client_ts=float("nan"), main=-1.0, side=0.0)  # engines off
         self.episode: EpisodeHandle | None = None
         self.t = 0
@@ -183,13 +185,19 @@ class GameSession:
         )
         self.send(json.loads(out.frame_json))
 
+    def set_lane(self, lane: int, lanes: int) -> None:
+        """Put the session on simulator worker ``lane`` of ``lanes``; its ticks are offset by
+        lane / lanes of a period, so the lanes' ticks interleave instead of landing together."""
+        self.lane = lane
+        self.offset = self.period * lane / lanes
+
     def begin_playing(self, now: float) -> None:
         self.phase = Phase.PLAYING
-        self.tick_no = math.ceil(now / self.period)
+        self.tick_no = math.ceil((now - self.offset) / self.period)
 
     @property
     def next_due(self) -> float:
-        return self.tick_no * self.period
+        return self.tick_no * self.period + self.offset
 
     def on_step(self, out: StepOut) -> StepResult:
         """Account for one step the simulator ran: returns the Step row, the frame and the outcome.

@@ -328,6 +328,11 @@ class ShardedSimulation:
         self.shards = shards
         self.has_controller = all(s.has_controller for s in shards)
 
+    @property
+    def lanes(self) -> int:
+        """Independent workers: the hub keeps one request in flight per lane (lane = key % lanes)."""
+        return len(self.shards)
+
     async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
         n = len(self.shards)
         t0 = time.perf_counter()
