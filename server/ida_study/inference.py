@@ -24,6 +24,7 @@ import logging
 import multiprocessing as mp
 import os
 import pickle
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -48,6 +49,9 @@ def _portable(exc: BaseException) -> BaseException:
 
 def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple, torch_threads: int) -> None:
     """The child: build the object, then answer method calls until told to stop or orphaned."""
+    # Ctrl+C in a terminal reaches the whole process group: the parent decides when the worker
+    # stops (it sends None, or its end of the pipe closes), so the child ignores it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     import torch
 
     torch.set_num_threads(torch_threads)

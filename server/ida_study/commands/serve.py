@@ -75,7 +75,9 @@ def _serve(args: argparse.Namespace, settings, controller) -> int:
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
     print(f"database: {settings.db}", flush=True)
-    where = "a worker process" if settings.inference == "process" else "the server process"
+    n = settings.inference_workers
+    where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
+             else "the server process")
     print(f"game: {f'controller from {settings.weights_dir}, inference in {where}' if controller is not None else 'pilot-only protocol, no controller'}; "
           "press Ctrl+C to stop (open episodes are stored as aborted)", flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, **UVICORN_WS_OPTIONS)
