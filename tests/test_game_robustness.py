@@ -272,3 +272,24 @@ def test_a_flooding_client_is_rate_limited_and_others_keep_time(tmp_path, contro
                 break
         assert errors[:1] == ["rate_limited"] and set(errors) == {"rate_limited"}
         assert run_episode_over(wb)["outcome"]["completed"] == 1
+
+
+def test_a_disconnected_sessions_env_is_dropped_even_when_nothing_else_runs(tmp_path, controller):
+    """The close reaches the simulator although no other session of its lane is due (the last
+    participant leaving): the env is freed and the scheduler has nothing left to send."""
+    import time
+
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    blocks = FixedBlocks(spec("pilot", step_limit=400, steps_per_second=50))
+    app = create_app(settings, controller=controller, blocks=blocks, study=False, outcome_s=0.0)
+    with TestClient(app) as client:
+        with client.websocket_connect(f"/ws/game/{token}") as ws:
+            assert ws.receive_json()["type"] == "hello"
+            while ws.receive_json()["type"] != "frame":
+                pass
+        hub = app.state.hub
+        deadline = time.monotonic() + 5
+        while (hub.sim.sim.sessions or hub._closes) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert hub.sim.sim.sessions == {} and hub._closes == {}

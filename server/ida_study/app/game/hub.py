@@ -105,7 +105,7 @@ class Outbox:
         self._queue(msg["type"] == "frame", msg)
 
     def send_frame_json(self, text: str) -> None:
-        """Queue a frame already encoded (the tick's worker thread encodes them)."""
+        """Queue a frame already encoded (the simulator encodes them)."""
         self._queue(True, text)
 
     def _queue(self, is_frame: bool, msg: dict | str) -> None:
@@ -249,16 +249,15 @@ class GameHub:
             try:
                 now = time.monotonic()
                 lanes, wake = self._advance(now)
-                for lane, (due, resets) in lanes.items():
+                # A free lane gets a request when it has sessions due or resetting, or only envs to drop.
+                for lane in set(lanes) | (set(self._closes) - self._busy):
+                    due, resets = lanes.get(lane, ([], []))
                     closes = self._closes.pop(lane, [])
                     if due or resets or closes:
                         self._busy.add(lane)
                         task = asyncio.get_running_loop().create_task(self._tick(lane, due, resets, closes, now))
                         self._ticks.add(task)
                         task.add_done_callback(self._ticks.discard)
-                for lane in list(self._closes):  # closes for a lane with nothing else to do right now
-                    if lane not in self._busy and self._closes[lane]:
-                        wake = now
             except Exception:  # never let one bad pass end the game for everyone
                 log.exception("game tick scheduling failed")
                 wake = time.monotonic() + 0.01
