@@ -72,13 +72,7 @@ def _random_simulator():
 
 def _simulation(inference: str, workers: int, torch_threads: int):
     """The server's simulation as `ida-study serve` runs it (worker processes or a thread)."""
-    from ida_study.app.game.sim import (
-        ShardedSimulation,
-        SimulatorProcess,
-        ThreadSimulator,
-        open_simulator_process,
-    )
-    from ida_study.inference import WorkerProcess
+    from ida_study.app.game.sim import ThreadSimulator, open_simulator_process, start_workers
 
     if inference == "thread":
         controller, source = _controller()
@@ -86,8 +80,7 @@ def _simulation(inference: str, workers: int, torch_threads: int):
     try:
         return open_simulator_process(workers=workers, torch_threads=torch_threads), "shipped weights"
     except FileNotFoundError:
-        procs = [WorkerProcess(_random_simulator, torch_threads=torch_threads).start() for _ in range(workers)]
-        return (ShardedSimulation([SimulatorProcess(p, True) for p in procs]),
+        return (start_workers(_random_simulator, workers=workers, torch_threads=torch_threads),
                 "random-init networks of the shipped architecture")
 
 
@@ -170,7 +163,7 @@ def tick_profile(n: int, ticks: int = 200) -> dict:
     decide_s = total_s = 0.0
     for k in range(ticks):
         t = time.process_time()
-        reply = sim.handle(TickRequest(steps=[s.step_in()[0] for s in sessions], seed=k))
+        reply = sim.handle(TickRequest(steps=[s.step_in() for s in sessions], seed=k))
         total_s += time.process_time() - t
         decide_s += reply.decide_s
         ended = [s for s, out in zip(sessions, reply.steps, strict=True) if out.outcome is not None]

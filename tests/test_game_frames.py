@@ -26,7 +26,7 @@ def test_frame_json_describes_the_env_state(show):
     s.on_reset(sim.handle(TickRequest(resets=[s.reset_in()])).resets[0], 0.0)
     assert sent[0]["type"] == "episode" and sent[1]["t"] == 0 and sent[1]["seq"] == -1
     s.set_input(PilotInput(4, 1.0, 0.6, -0.8))
-    reply = sim.handle(TickRequest(steps=[s.step_in()[0]]))
+    reply = sim.handle(TickRequest(steps=[s.step_in()]))
     res = s.on_step(reply.steps[0])
     frame = json.loads(res.frame_json)
     assert frame == res.frame

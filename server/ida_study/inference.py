@@ -182,7 +182,7 @@ class WorkerProcess:
                 conn.send(request)
                 self._unread += 1
                 if not conn.poll(self.timeout_s):
-                    raise InferenceError(f"the worker process did not answer within {self.timeout_s:g} s")
+                    raise self._no_answer()
                 reply = conn.recv()
                 self._unread -= 1
             except (EOFError, OSError, InferenceError) as exc:
@@ -215,8 +215,7 @@ class WorkerProcess:
                 reply = conn.recv()
                 self._unread -= 1
             except TimeoutError as exc:
-                raise self._broken(proc, conn, InferenceError(
-                    f"the worker process did not answer within {self.timeout_s:g} s")) from exc
+                raise self._broken(proc, conn, self._no_answer()) from exc
             except (EOFError, OSError) as exc:
                 raise self._broken(proc, conn, exc) from exc
         finally:
@@ -238,12 +237,15 @@ class WorkerProcess:
         try:
             while self._unread:
                 if not conn.poll(self.timeout_s):
-                    raise InferenceError(f"the worker process did not answer within {self.timeout_s:g} s")
+                    raise self._no_answer()
                 conn.recv()
                 self._unread -= 1
         except (EOFError, OSError, InferenceError) as exc:
             raise self._broken(proc, conn, exc) from exc
         return conn, proc
+
+    def _no_answer(self) -> InferenceError:
+        return InferenceError(f"the worker process did not answer within {self.timeout_s:g} s")
 
     def _broken(self, proc: Any, conn: Connection, exc: BaseException) -> InferenceError:
         """Forget a dead or hung child (the next call starts another); the error to raise."""

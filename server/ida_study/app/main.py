@@ -31,31 +31,31 @@ log = logging.getLogger("ida_study.app")
 UVICORN_WS_OPTIONS = {"ws_max_size": 1 << 16, "ws_per_message_deflate": False}
 
 
+def simulation_for(settings: Settings, *, with_controller: bool = True) -> Simulation:
+    """The simulation ``settings.inference`` asks for, on ``settings.weights_dir`` (FileNotFoundError
+    when the weights are missing), or with no controller (pilot mode only)."""
+    if settings.inference == "thread":
+        return ThreadSimulator(load_controller(settings.weights_dir) if with_controller else None)
+    return open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
+                                  torch_threads=settings.torch_threads, with_controller=with_controller)
+
+
 def open_simulation(settings: Settings, controller: Controller | Simulation | None = None) -> tuple[Simulation, bool]:
     """Where the game's envs and controller live, and whether the app owns it (closes it at shutdown).
 
-    A `Controller` given: in this process, on a worker thread. A `Simulation` given (e.g. the
-    `SimulatorProcess` that `ida-study serve` starts): used as it is. None: as ``settings.inference``
-    says, on ``settings.weights_dir``; without weights only pilot-mode blocks can run.
+    A `Controller` given: in this process, on a worker thread. A `Simulation` given (e.g. the one
+    `ida-study serve` starts): used as it is. None: `simulation_for` the settings; without weights
+    only pilot-mode blocks can run.
     """
     if controller is not None and hasattr(controller, "run"):
         return controller, False
     if controller is not None:
         return ThreadSimulator(controller), True
-    if settings.inference == "thread":
-        try:
-            ctrl = load_controller(settings.weights_dir)
-        except FileNotFoundError as exc:
-            log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
-            ctrl = None
-        return ThreadSimulator(ctrl), True
     try:
-        return open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
-                                          torch_threads=settings.torch_threads), True
+        return simulation_for(settings), True
     except FileNotFoundError as exc:
         log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
-        return open_simulator_process(workers=settings.inference_workers, torch_threads=settings.torch_threads,
-                                      with_controller=False), True
+        return simulation_for(settings, with_controller=False), True
 
 
 def create_app(
@@ -69,7 +69,7 @@ def create_app(
     """The app for ``settings`` (defaults from the environment).
 
     ``controller``: a `Controller` (run on a worker thread of this process), or a started
-    `SimulatorProcess` owned by the caller; default: opened at start as `open_simulation` says.
+    `Simulation` owned by the caller; default: opened at start as `open_simulation` says.
     ``blocks``: which block a participant plays (default: the participant journey).
     ``study``: mount the participant/admin routes on the protocol (False: the game alone, for tests
     and benchmarks that make their own participants). ``outcome_s``: outcome display between episodes.

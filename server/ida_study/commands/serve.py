@@ -39,36 +39,30 @@ def run(args: argparse.Namespace) -> int:
         print(f"ida-study serve: cannot use the protocol: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    controller = None
+    sim = None  # a pilot-only protocol: the app opens one without weights if they are missing
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
+        from ida_study.app.main import simulation_for
+
         try:
-            if settings.inference == "process":
-                from ida_study.app.game.sim import open_simulator_process
-
-                controller = open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
-                                          torch_threads=settings.torch_threads)
-            else:
-                from ida_study.control import load_controller
-
-                controller = load_controller(settings.weights_dir)
+            sim = simulation_for(settings)
         except FileNotFoundError as exc:
             print(f"ida-study serve: the protocol has {'/'.join(assisted)} conditions but {exc}", file=sys.stderr)
             return 2
     try:
-        return _serve(args, settings, controller)
+        return _serve(args, settings, sim)
     finally:
-        if hasattr(controller, "close"):
-            controller.close()
+        if sim is not None:
+            sim.close()
 
 
-def _serve(args: argparse.Namespace, settings, controller) -> int:
+def _serve(args: argparse.Namespace, settings, sim) -> int:
     import uvicorn
 
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
     from ida_study.study.setup import startup_message
 
-    app = create_app(settings, controller=controller)
+    app = create_app(settings, controller=sim)
     host_for_url = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{host_for_url}:{settings.port}"
     print(startup_message(app.state.study, base), flush=True)
@@ -78,7 +72,8 @@ def _serve(args: argparse.Namespace, settings, controller) -> int:
     n = settings.inference_workers
     where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
              else "the server process")
-    print(f"game: {f'controller from {settings.weights_dir}, inference in {where}' if controller is not None else 'pilot-only protocol, no controller'}; "
-          "press Ctrl+C to stop (open episodes are stored as aborted)", flush=True)
+    what = f"controller from {settings.weights_dir}" if sim is not None else "pilot-only protocol"
+    print(f"game: {what}, envs and inference in {where}; press Ctrl+C to stop (open episodes are stored as "
+          "aborted)", flush=True)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, **UVICORN_WS_OPTIONS)
     return 0

@@ -276,7 +276,7 @@ class GameHub:
         """One lane's tick: one request to its worker, then the frames, rows and episode messages."""
         try:
             t0 = time.perf_counter()
-            req = TickRequest(resets=[s.reset_in() for s in resets], steps=[s.step_in()[0] for s in due],
+            req = TickRequest(resets=[s.reset_in() for s in resets], steps=[s.step_in() for s in due],
                               closes=closes)
             reply: TickReply = await self.sim.run(req, self.rng)  # a dead worker answers each session with the error
             self._publish_resets(resets, reply.resets, time.monotonic())

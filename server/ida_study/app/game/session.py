@@ -119,11 +119,11 @@ class GameSession:
         if inp.seq >= self.input.seq:
             self.input = inp
 
-    def step_in(self) -> tuple[StepIn, PilotInput]:
-        """This tick's step for the simulator, with the input it applies (read once: a newer one
-        may arrive while the tick computes and belongs to the next step)."""
+    def step_in(self) -> StepIn:
+        """This tick's step for the simulator, with the latest input (read once: a newer one may
+        arrive while the tick computes and belongs to the next step)."""
         inp = self.input
-        return StepIn(self.key, inp.main, inp.side, inp.seq, inp.client_ts), inp
+        return StepIn(self.key, inp.main, inp.side, inp.seq, inp.client_ts)
 
     # -- episodes --------------------------------------------------------------------------------
     @property

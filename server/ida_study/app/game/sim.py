@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +29,9 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from ida_study.control import torch_seed
+from ida_study.control import load_controller, torch_seed
 from ida_study.envs import GoalLunarLander
-from ida_study.inference import InferenceError
+from ida_study.inference import InferenceError, WorkerProcess
 
 if TYPE_CHECKING:
     from ida_study.control import Controller
@@ -108,7 +109,6 @@ class TickReply:
     resets: list[ResetOut | BaseException]
     steps: list[StepOut | BaseException]
     decide_s: float = 0.0  # wall time of the batched decision
-    compute_s: float = 0.0  # wall time of the whole request
 
 
 class _Session:
@@ -135,12 +135,11 @@ class Simulator:
         self.sessions: dict[int, _Session] = {}
 
     def handle(self, req: TickRequest) -> TickReply:
-        t0 = time.perf_counter()
         for key in req.closes:
             self.sessions.pop(key, None)
         resets = [self._reset(r) for r in req.resets]
         steps, decide_s = self._steps(req.steps, req.seed)
-        return TickReply(resets, steps, decide_s, time.perf_counter() - t0)
+        return TickReply(resets, steps, decide_s)
 
     # -- resets ----------------------------------------------------------------------------------
     def _reset(self, r: ResetIn) -> ResetOut | BaseException:
@@ -281,8 +280,6 @@ class ThreadSimulator:
 
 def simulator_on_weights(weights_dir: str | None = None, q_reduce: str = "min") -> Simulator:
     """The inference worker's object: a `Simulator` on the given (default: shipped) weights."""
-    from ida_study.control import load_controller
-
     return Simulator(load_controller(weights_dir, q_reduce))
 
 
@@ -335,7 +332,6 @@ class ShardedSimulation:
 
     async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
         n = len(self.shards)
-        t0 = time.perf_counter()
         parts = [TickRequest() for _ in range(n)]
         for r in req.resets:
             parts[r.key % n].resets.append(r)
@@ -350,8 +346,7 @@ class ShardedSimulation:
         steps_it = {i: iter(r.steps) for i, r in replies.items()}
         return TickReply(resets=[next(resets_it[r.key % n]) for r in req.resets],
                          steps=[next(steps_it[st.key % n]) for st in req.steps],
-                         decide_s=max((r.decide_s for r in replies.values()), default=0.0),
-                         compute_s=time.perf_counter() - t0)
+                         decide_s=max((r.decide_s for r in replies.values()), default=0.0))
 
     def close(self) -> None:
         for shard in self.shards:
@@ -362,26 +357,27 @@ class ShardedSimulation:
         return [pid for shard in self.shards for pid in shard.pids]
 
 
-def open_simulator_process(weights_dir: str | Path | None = None, *, workers: int = 1, torch_threads: int = 1,
-                           with_controller: bool = True, q_reduce: str = "min") -> ShardedSimulation:
-    """Start ``workers`` inference worker processes on the weights (FileNotFoundError when they are
-    missing); they start in parallel."""
-    from concurrent.futures import ThreadPoolExecutor as Pool
-
-    from ida_study.inference import WorkerProcess
-
+def start_workers(factory: Callable[..., Simulator], args: tuple = (), *, workers: int = 1, torch_threads: int = 1,
+                  has_controller: bool = True) -> ShardedSimulation:
+    """Start ``workers`` worker processes, each building ``factory(*args)``, in parallel; the first
+    start error (e.g. FileNotFoundError for missing weights) is raised after stopping them all."""
     if not 1 <= workers <= 16:
         raise ValueError(f"workers must be within 1..16, got {workers}")
-    if with_controller:
-        factory, args = simulator_on_weights, (None if weights_dir is None else str(weights_dir), q_reduce)
-    else:
-        factory, args = pilot_only_simulator, ()
     procs = [WorkerProcess(factory, args, torch_threads=torch_threads) for _ in range(workers)]
-    with Pool(workers) as pool:
-        started = [pool.submit(p.start) for p in procs]
-        errors = [f.exception() for f in started]
+    with ThreadPoolExecutor(workers) as pool:
+        errors = [f.exception() for f in [pool.submit(p.start) for p in procs]]
     if any(errors):
         for p in procs:
             p.close()
         raise next(e for e in errors if e is not None)
-    return ShardedSimulation([SimulatorProcess(p, with_controller) for p in procs])
+    return ShardedSimulation([SimulatorProcess(p, has_controller) for p in procs])
+
+
+def open_simulator_process(weights_dir: str | Path | None = None, *, workers: int = 1, torch_threads: int = 1,
+                           with_controller: bool = True, q_reduce: str = "min") -> ShardedSimulation:
+    """Start ``workers`` inference worker processes on the weights (FileNotFoundError when they are
+    missing), or on no controller (pilot mode only)."""
+    if with_controller:
+        return start_workers(simulator_on_weights, (None if weights_dir is None else str(weights_dir), q_reduce),
+                             workers=workers, torch_threads=torch_threads)
+    return start_workers(pilot_only_simulator, workers=workers, torch_threads=torch_threads, has_controller=False)
