@@ -87,6 +87,16 @@ def _episode_frames(log: FrameLog, index: int) -> list[dict]:
     return out
 
 
+def _open_logged(browser, log: FrameLog, url: str, width: int, height: int):
+    """A page at ``url`` whose websocket messages go to ``log``; returns it and its JavaScript errors."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    page.on("websocket", log.attach)
+    page.goto(url)
+    return page, errors
+
+
 def test_browser_keys_fly_the_lander_and_an_episode_finishes(tmp_path, browser):
     ARTIFACTS.mkdir(exist_ok=True)
     settings = settings_for(tmp_path)
@@ -96,11 +106,7 @@ def test_browser_keys_fly_the_lander_and_an_episode_finishes(tmp_path, browser):
     app = create_app(settings, controller=test_controller(), blocks=blocks, study=False, outcome_s=0.3)
     log = FrameLog()
     with LiveServer(app) as server:
-        page = browser.new_page(viewport={"width": 900, "height": 700})
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.on("websocket", log.attach)
-        page.goto(f"{server.url}/static/play.html?token={token}")
+        page, errors = _open_logged(browser, log, f"{server.url}/static/play.html?token={token}", 900, 700)
         page.locator("canvas").focus()
 
         # (episode, key, what the frames must show while it is held)
@@ -160,11 +166,8 @@ def test_browser_participant_link_to_practice_flight(tmp_path, browser):
         s.commit()
     log = FrameLog()
     with LiveServer(app) as server:
-        page = browser.new_page(viewport={"width": 1000, "height": 800})
-        errors: list[str] = []
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.on("websocket", log.attach)
-        page.goto(server.url + path.replace("{{%PROLIFIC_PID%}}", "browser-1"))
+        page, errors = _open_logged(browser, log, server.url + path.replace("{{%PROLIFIC_PID%}}", "browser-1"),
+                                    1000, 800)
         page.locator("#consent-agree").click()
         page.locator("#continue").click()  # instructions
         page.locator(".ida-input-check").wait_for()
