@@ -344,6 +344,8 @@ def main() -> int:
             "rate_median": float(np.median(rates)),
             "rate_min": float(rates.min()),
             "late_fraction": s1["late_fraction"],
+            "late_lane_busy": s1["late_lane_busy"],
+            **{k: s1[k] for k in ("sim_wall_ms_p50", "sim_wall_ms_p99", "sim_cpu_ms_p50", "sim_cpu_ms_p99")},
             "ticks": s1["ticks"],
             "tick_ms_p50": s1["tick_ms_p50"],
             "tick_ms_p99": s1["tick_ms_p99"],

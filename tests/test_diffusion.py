@@ -50,8 +50,9 @@ def test_partial_diffusion_moves_a_noised_action_towards_the_data():
 
 
 @pytest.mark.parametrize("k", [1, 2, 10, 50])
-def test_the_uniform_k_fast_path_gives_the_general_paths_results_exactly(k):
-    """One γ for the whole batch takes `_diffuse_uniform`; it must be the same computation."""
+def test_the_uniform_k_fast_path_gives_the_general_paths_results(k):
+    """One γ for the whole batch takes `_diffuse_uniform` (weights folded per timestep): the same
+    chain and random draws as the general path, equal up to float32 rounding."""
     copilot = DiffusionCopilot()  # random weights: the arithmetic is what is compared
     rng = np.random.default_rng(k)
     state = torch.as_tensor(rng.normal(size=(7, 8)).astype(np.float32))
@@ -60,4 +61,36 @@ def test_the_uniform_k_fast_path_gives_the_general_paths_results_exactly(k):
     fast = copilot.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(5))
     copilot.uniform_fast_path = False
     general = copilot.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(5))
-    assert torch.equal(fast, general)
+    assert torch.allclose(fast, general, rtol=0, atol=1e-5)
+    assert not torch.equal(fast, action)
+
+
+def test_the_fast_path_follows_weight_changes_and_the_shipped_weights():
+    """The folded weights are rebuilt when a parameter changes in place (a training step, a load),
+    and the fast path agrees with the general one on the shipped copilot."""
+    from ida_study.diffusion import load_copilot
+
+    def both(cop, seed=3):
+        rng = np.random.default_rng(seed)
+        state = torch.as_tensor(rng.normal(size=(40, 8)).astype(np.float32))
+        action = torch.as_tensor(rng.uniform(-1, 1, (40, 2)).astype(np.float32))
+        ks = torch.full((40,), 10, dtype=torch.long)
+        cop.uniform_fast_path = True
+        fast = cop.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(seed))
+        cop.uniform_fast_path = False
+        general = cop.partial_diffuse_t(state, action, ks, torch.Generator().manual_seed(seed))
+        cop.uniform_fast_path = True
+        return fast, general
+
+    cop = DiffusionCopilot()
+    before, _ = both(cop)
+    opt = torch.optim.SGD(cop.net.parameters(), lr=0.5)
+    loss = cop.loss(torch.randn(64, 8), torch.rand(64, 2) * 2 - 1)
+    loss.backward()
+    opt.step()
+    fast, general = both(cop)
+    assert not torch.allclose(fast, before, atol=1e-3)  # the step changed the model...
+    assert torch.allclose(fast, general, rtol=0, atol=1e-5)  # ...and the fast path saw it
+    cop.load_state_dict(load_copilot().state_dict())
+    fast, general = both(cop)
+    assert torch.allclose(fast, general, rtol=0, atol=1e-5)

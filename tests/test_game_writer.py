@@ -67,3 +67,40 @@ def test_a_failing_job_does_not_stop_the_writer(tmp_path):
     writer.submit(lambda s: s.scalar(select(func.count()).select_from(Step)), lambda r, e: results.append((r, e)))
     writer.stop()
     assert results == [(0, None)] and writer.errors == 1
+
+
+def test_the_compiled_step_insert_stores_what_cores_insert_stores(tmp_path):
+    """The writer's one-compile insert (positional dialects) against Core's per-row insert: the
+    same values, types and NULLs, numpy scalars included."""
+    import numpy as np
+    from ida_study.app.game.writer import _StepInsert
+
+    stored = {}
+    for path in ("compiled", "core"):
+        url = f"sqlite:///{tmp_path / (path + '.db')}"
+        (pid, _token), = add_participants(url, 1)
+        engine = make_engine(url)
+        with Session(engine) as s, s.begin():
+            block = Block(participant_id=pid, kind="test", index=0, condition_id="c", label="A", n_episodes=1)
+            s.add(block)
+            s.flush()
+            ep = Episode(participant_id=pid, block_id=block.id, index_in_block=0, condition_id="c", mode="ida", seed=1,
+                         pad_x=0.0)
+            s.add(ep)
+            s.flush()
+            rows = [{**_row(0), "episode_id": ep.id},
+                    {**_row(1), "episode_id": ep.id, "copilot_main": np.float32(0.25), "copilot_side": -0.5,
+                     "intervened": np.bool_(True), "advantage": 1.0, "input_seq": 7, "client_ts": 12.5,
+                     "obs_x": np.float64(0.125)}]
+            insert = _StepInsert(engine.dialect)
+            assert insert.sql is not None  # SQLite is positional: the compiled path is taken
+            if path == "core":
+                insert.sql = None
+            insert.execute(s.connection(), rows)
+        with engine.connect() as c:
+            stored[path] = c.exec_driver_sql(
+                "SELECT t, obs_x, copilot_main, copilot_side, intervened, typeof(intervened), advantage, input_seq, "
+                "client_ts, typeof(obs_x) FROM steps ORDER BY t").fetchall()
+    assert stored["compiled"] == stored["core"]
+    assert stored["compiled"][1][:9] == (1, 0.125, 0.25, -0.5, 1, "integer", 1.0, 7, 12.5)
+    assert stored["compiled"][0][2] is None and stored["compiled"][0][9] == "real"

@@ -128,25 +128,57 @@ class DiffusionCopilot(nn.Module):
 
     def _diffuse_uniform(self, state: torch.Tensor, action: torch.Tensor, k: int,
                          generator: torch.Generator | None) -> torch.Tensor:
-        """`partial_diffuse_t` when every row has the same k > 0 (the usual batch: one γ for all): the
-        same arithmetic, in the same order and with the same random draws, but with the timestep's
-        embeddings and schedule constants taken once per step instead of gathered per row, and no
-        row masks. Half the tensor operations; results equal the general path's (tested)."""
-        sched, consts, net = self.schedule._f32, self.schedule.step_constants, self.net
+        """`partial_diffuse_t` when every row has the same k > 0 (the usual batch: one γ for all).
+
+        The same chain with the same random draws, on weights folded per timestep (`_folded`):
+        each layer's timestep embedding is multiplied into its weights and bias, the state's share
+        of the first layer is one matrix product, and the reverse step's affine map is folded into
+        the output layer. About half the tensor operations of the general path; results equal its
+        results up to float32 rounding (tested to 1e-5)."""
+        alpha_bar = self.schedule._f32["alpha_bars"][k]
         noise = torch.randn(action.shape, generator=generator)
-        ab_k = sched["alpha_bars"][k]
-        x = ab_k.sqrt() * action + (1 - ab_k).sqrt() * noise
+        x = alpha_bar.sqrt() * action + (1 - alpha_bar).sqrt() * noise
+        folded = self._folded()
         for t in range(k, 0, -1):
-            h = torch.cat([x, state], dim=-1)
-            for layer, emb in zip(net.layers, net.t_embed, strict=True):
-                h = F.softplus(layer(h) * emb.weight[t])
-            eps = net.out(h)
+            w1x, w1s, b1, w2, b2, w3, b3, wo, bo, inv_sqrt_alpha, sigma = folded[t]
+            h = F.softplus(torch.addmm(torch.addmm(b1, state, w1s), x, w1x))
+            h = F.softplus(torch.addmm(b2, h, w2))
+            h = F.softplus(torch.addmm(b3, h, w3))
             z = torch.randn(action.shape, generator=generator)
-            coef, sqrt_alpha, sigma = consts[t]
-            x = (x - coef * eps) / sqrt_alpha
+            base = x * inv_sqrt_alpha + bo  # x_{t-1} = x_t / √α_t − (β_t / √(1−ᾱ_t) / √α_t)·ε + σ_t·z
             if t > 1:
-                x = x + sigma * z
+                base = base + sigma * z
+            x = torch.addmm(base, h, wo)
         return x.clamp(-1.0, 1.0)
+
+    @torch.no_grad()
+    def _folded(self) -> list[tuple]:
+        """Per timestep t (index 1..T): the network's weights with the embedding of t folded in
+        (transposed for ``addmm``), and the reverse step's constants. Rebuilt when any parameter
+        changed in place (training steps, ``load_state_dict``)."""
+        net = self.net
+        if len(net.layers) != 3:  # the folded loop is written for the shipped depth
+            raise NotImplementedError("the uniform fast path needs 3 hidden layers")
+        version = tuple(p._version for p in net.parameters())
+        if getattr(self, "_folded_cache", (None, None))[0] == version:
+            return self._folded_cache[1]
+        d_act = self.cfg.act_dim
+        out = [()]
+        for t in range(1, self.cfg.T + 1):
+            coef, sqrt_alpha, sigma = self.schedule.step_constants[t]
+            parts: list[torch.Tensor] = []
+            for i, (layer, emb) in enumerate(zip(net.layers, net.t_embed, strict=True)):
+                e = emb.weight[t]
+                w = (layer.weight * e[:, None]).T.contiguous()  # (in, hidden)
+                if i == 0:
+                    parts += [w[:d_act].contiguous(), w[d_act:].contiguous()]
+                else:
+                    parts.append(w)
+                parts.append(layer.bias * e)
+            scale = -(coef / sqrt_alpha)
+            out.append((*parts, (scale * net.out.weight).T.contiguous(), scale * net.out.bias, 1.0 / sqrt_alpha, sigma))
+        self._folded_cache = (version, out)
+        return out
 
     def __call__(self, state: np.ndarray, action: np.ndarray, gamma: float | np.ndarray = 0.2,
                  generator: torch.Generator | None = None) -> np.ndarray:  # type: ignore[override]

@@ -150,8 +150,11 @@ class TickStats:
         self.durations: deque[float] = deque(maxlen=keep)  # seconds from tick start to frames queued
         self.lateness: deque[float] = deque(maxlen=keep)  # seconds the tick started after it was due
         self.batch: deque[int] = deque(maxlen=keep)
+        self.sim_wall: deque[float] = deque(maxlen=keep)  # seconds the simulator spent on the request
+        self.sim_cpu: deque[float] = deque(maxlen=keep)  # CPU seconds it used for it
         self.ticks = 0
         self.late_ticks = 0
+        self.late_lane_busy = 0  # late ticks whose lane's previous request was still in flight when due
         self.session_steps = 0
         self.skipped_steps = 0  # steps a session fell more than a period behind by, and skipped
 
@@ -166,12 +169,17 @@ class TickStats:
             "ticks": self.ticks,
             "late_ticks": self.late_ticks,
             "late_fraction": self.late_ticks / self.ticks if self.ticks else None,
+            "late_lane_busy": self.late_lane_busy,
             "session_steps": self.session_steps,
             "skipped_steps": self.skipped_steps,
             "tick_ms_p50": None if not self.durations else 1e3 * pct(self.durations, 50),
             "tick_ms_p99": None if not self.durations else 1e3 * pct(self.durations, 99),
             "lateness_ms_p50": None if not self.lateness else 1e3 * pct(self.lateness, 50),
             "lateness_ms_p99": None if not self.lateness else 1e3 * pct(self.lateness, 99),
+            "sim_wall_ms_p50": None if not self.sim_wall else 1e3 * pct(self.sim_wall, 50),
+            "sim_wall_ms_p99": None if not self.sim_wall else 1e3 * pct(self.sim_wall, 99),
+            "sim_cpu_ms_p50": None if not self.sim_cpu else 1e3 * pct(self.sim_cpu, 50),
+            "sim_cpu_ms_p99": None if not self.sim_cpu else 1e3 * pct(self.sim_cpu, 99),
             "batch_mean": float(np.mean(np.fromiter(self.batch, float))) if self.batch else None,
         }
 
@@ -215,6 +223,7 @@ class GameHub:
         # their own grid, offset by period / lanes, with at most one request in flight per lane.
         self.lanes = max(1, int(getattr(sim, "lanes", 1)))
         self._busy: set[int] = set()  # lanes with a request in flight
+        self._free_at: dict[int, float] = {}  # per lane: when its last request was answered
         self._ticks: set[asyncio.Task] = set()
         self._deferred: dict[int, list[_Client]] = {}  # per lane: disconnects to finish once its tick is published
         self._closes: dict[int, list[int]] = {}  # per lane: simulator keys of sessions gone, for the next request
@@ -276,16 +285,20 @@ class GameHub:
         """One lane's tick: one request to its worker, then the frames, rows and episode messages."""
         try:
             t0 = time.perf_counter()
+            free_at = self._free_at.get(lane, 0.0)
             req = TickRequest(resets=[s.reset_in() for s in resets], steps=[s.step_in() for s in due],
                               closes=closes)
             reply: TickReply = await self.sim.run(req, self.rng)  # a dead worker answers each session with the error
             self._publish_resets(resets, reply.resets, time.monotonic())
             if due:
-                self._publish(due, reply.steps, now, now - min(s.next_due for s in due), t0)
+                self.stats.sim_wall.append(reply.wall_s)
+                self.stats.sim_cpu.append(reply.cpu_s)
+                self._publish(due, reply.steps, now, min(s.next_due for s in due), free_at, t0)
         except Exception:  # never let one bad tick end the game for everyone
             log.exception("game tick failed")
         finally:
             self._busy.discard(lane)
+            self._free_at[lane] = time.monotonic()
             for client in self._deferred.pop(lane, []):
                 self._finish_detach(client)
             self._wake.set()
@@ -322,17 +335,23 @@ class GameHub:
             elif s.phase is Phase.RESETTING:  # else it was detached meanwhile
                 s.on_reset(out, now)
 
-    def _publish(self, due: list[GameSession], computed: list, now: float, lateness: float, t0: float) -> None:
+    def _publish(self, due: list[GameSession], computed: list, now: float, due_at: float, free_at: float,
+                 t0: float) -> None:
         """Back on the loop: queue rows (before episodes close), send frames, close ended episodes.
 
-        ``now`` is when the tick started; ``lateness`` how long after it was due.
+        ``now`` is when the tick started, ``due_at`` when it was due, ``free_at`` when the lane's
+        previous request was answered.
         """
         stats = self.stats
         stats.ticks += 1
+        lateness = now - due_at
         stats.lateness.append(lateness)
         stats.batch.append(len(due))
-        if lateness > self.late_after * min(s.period for s in due):
+        allowed = self.late_after * min(s.period for s in due)
+        if lateness > allowed:
             stats.late_ticks += 1
+            if free_at > due_at + allowed:  # the worker was still busy, not the loop slow to wake
+                stats.late_lane_busy += 1
         rows = []
         ended: list[tuple[GameSession, str]] = []
         for s, out in zip(due, computed, strict=True):

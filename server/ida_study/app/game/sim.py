@@ -109,6 +109,8 @@ class TickReply:
     resets: list[ResetOut | BaseException]
     steps: list[StepOut | BaseException]
     decide_s: float = 0.0  # wall time of the batched decision
+    wall_s: float = 0.0  # wall time of the whole request in the simulator
+    cpu_s: float = 0.0  # CPU time of the simulator's thread for it (wall_s ≫ cpu_s: it waited for a core)
 
 
 class _Session:
@@ -135,11 +137,12 @@ class Simulator:
         self.sessions: dict[int, _Session] = {}
 
     def handle(self, req: TickRequest) -> TickReply:
+        wall, cpu = time.perf_counter(), time.thread_time()
         for key in req.closes:
             self.sessions.pop(key, None)
         resets = [self._reset(r) for r in req.resets]
         steps, decide_s = self._steps(req.steps, req.seed)
-        return TickReply(resets, steps, decide_s)
+        return TickReply(resets, steps, decide_s, time.perf_counter() - wall, time.thread_time() - cpu)
 
     # -- resets ----------------------------------------------------------------------------------
     def _reset(self, r: ResetIn) -> ResetOut | BaseException:
@@ -346,7 +349,9 @@ class ShardedSimulation:
         steps_it = {i: iter(r.steps) for i, r in replies.items()}
         return TickReply(resets=[next(resets_it[r.key % n]) for r in req.resets],
                          steps=[next(steps_it[st.key % n]) for st in req.steps],
-                         decide_s=max((r.decide_s for r in replies.values()), default=0.0))
+                         decide_s=max((r.decide_s for r in replies.values()), default=0.0),
+                         wall_s=max((r.wall_s for r in replies.values()), default=0.0),
+                         cpu_s=max((r.cpu_s for r in replies.values()), default=0.0))
 
     def close(self) -> None:
         for shard in self.shards:

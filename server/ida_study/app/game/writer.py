@@ -1,7 +1,8 @@
 """The game's database writer: one thread, its own connections, every game write in order.
 
-The tick loop never waits on the database. It hands the writer step rows (bulk-inserted with Core
-``insert(Step)``, committed at least every ``flush_s``) and small jobs (open an episode, close an
+The tick loop never waits on the database. It hands the writer step rows (bulk-inserted with the
+``insert(Step)`` statement compiled once for the engine's dialect, committed at least every
+``flush_s``) and small jobs (open an episode, close an
 episode, open/close a connection, finish a block), all executed in submission order on this one
 thread, so an episode's steps are always written before the row that closes it and a reconnect's
 reads see every write of the connection before it.
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import operator
 import queue
 import threading
 import time
@@ -45,6 +47,7 @@ class GameWriter:
 
     def __init__(self, engine: Engine, flush_s: float = 0.5) -> None:
         self.factory = session_factory(engine)
+        self._insert = _StepInsert(engine.dialect)
         self.flush_s = flush_s
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self._pending: list[tuple[EpisodeHandle, dict]] = []
@@ -132,9 +135,8 @@ class GameWriter:
         if not rows:
             return
         try:
-            # Core executemany on the table: the ORM's bulk path costs several times more per row
             with self.factory() as session, session.begin():
-                session.connection().execute(insert(Step.__table__), rows)
+                self._insert.execute(session.connection(), rows)
             self.rows_written += len(rows)
         except Exception:
             self.errors += 1
@@ -154,3 +156,43 @@ class GameWriter:
                 done(result, error)
             except Exception:
                 log.exception("game database callback failed")
+
+
+class _StepInsert:
+    """The bulk insert of step rows (dicts of the Step columns but ``id``).
+
+    Core's ``execute(insert(Step), rows)`` compiles parameters per row: at 2,500 rows a second (50
+    live sessions) that is most of the writer's time, on a thread that shares the interpreter lock
+    with the tick loop. For dialects with positional parameters (SQLite's ``?``) the statement is
+    compiled once here and each row becomes a tuple, with the columns' own bind processors (for
+    SQLite only the Boolean's) applied; other dialects take Core's path.
+    """
+
+    def __init__(self, dialect) -> None:
+        self.stmt = insert(Step.__table__)
+        self.sql: str | None = None
+        columns = [c.name for c in Step.__table__.columns if c.name != "id"]
+        compiled = self.stmt.compile(dialect=dialect, column_keys=columns)
+        if dialect.positional and compiled.positiontup and set(compiled.positiontup) == set(columns):
+            order = list(compiled.positiontup)
+            self.sql = str(compiled)
+            self.getter = operator.itemgetter(*order)
+            self.procs = [(i, proc) for i, name in enumerate(order)
+                          if (proc := Step.__table__.c[name].type.bind_processor(dialect)) is not None]
+
+    def execute(self, conn, rows: list[dict]) -> None:
+        if self.sql is None:
+            conn.execute(self.stmt, rows)
+            return
+        getter, procs = self.getter, self.procs
+        if procs:
+            params = []
+            for row in rows:
+                values = list(getter(row))
+                for i, proc in procs:
+                    if values[i] is not None:
+                        values[i] = proc(values[i])
+                params.append(tuple(values))
+        else:
+            params = [getter(row) for row in rows]
+        conn.exec_driver_sql(self.sql, params)
