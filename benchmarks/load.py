@@ -16,6 +16,11 @@ stepping, then measures for ``--seconds``:
 
 ``--inference process --workers W`` serves as `ida-study serve` does (W worker processes);
 ``--inference thread`` computes the simulator on a thread of the server process.
+``--bots-nice N`` runs the bots on a thread at nice N (the server and its workers stay at the
+benchmark's own priority): in a study the participants' browsers are on their own machines, and a
+positive value lets the server's work go first when both want the same core. ``--repeat K`` runs
+every configuration K times, interleaved (run 1 of each, then run 2 of each, ...), so that
+configurations are compared across the machine's slow and fast spells alike.
 
 The controller is the shipped one when its weights exist; otherwise the same networks at random
 init (inference cost depends on the architecture only), and the report says which.
@@ -76,7 +81,7 @@ def _simulation(inference: str, workers: int, torch_threads: int):
 
     if inference == "thread":
         controller, source = _controller()
-        return ThreadSimulator(controller), source
+        return ThreadSimulator(controller, torch_threads=torch_threads), source
     try:
         return open_simulator_process(workers=workers, torch_threads=torch_threads), "shipped weights"
     except FileNotFoundError:
@@ -256,7 +261,36 @@ async def _measure(base: str, ws_base: str, tokens: list[str], seconds: float, e
             "load_avg_1min": os.getloadavg()[0]}
 
 
-def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str, workers: int) -> dict:
+def _run_bots(coro, nice: int):
+    """Run the bots' event loop (uvloop, as the server) on a thread of its own at ``nice``: Linux
+    keeps a nice value per thread, so the next run's server, started from the main thread, keeps
+    the benchmark's priority."""
+    import threading
+
+    import torch
+    from ida_study.bots import run
+
+    box: dict = {}
+
+    def main() -> None:
+        try:
+            torch.set_num_threads(1)  # torch's thread settings are per thread: without this, 5 bots used 0.77 cores
+            if nice:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+            box["out"] = run(coro)
+        except BaseException as exc:  # re-raised on the caller's thread
+            box["error"] = exc
+
+    thread = threading.Thread(target=main, name="bots")
+    thread.start()
+    thread.join()
+    if "error" in box:
+        raise box["error"]
+    return box["out"]
+
+
+def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str, workers: int,
+            bots_nice: int = 0) -> dict:
     with tempfile.TemporaryDirectory(prefix="ida-load-") as tmp:
         db = f"sqlite:///{Path(tmp) / 'load.db'}"
         tokens = _participants(db, n)
@@ -267,9 +301,7 @@ def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, infere
         try:
             base = f"http://127.0.0.1:{port}"
             _wait_up(base, proc)
-            from ida_study.bots import run
-
-            out = run(_measure(base, f"ws://127.0.0.1:{port}", tokens, seconds, expert))  # uvloop, as the server
+            out = _run_bots(_measure(base, f"ws://127.0.0.1:{port}", tokens, seconds, expert), bots_nice)
         finally:
             proc.terminate()
             proc.wait(60)
@@ -303,7 +335,9 @@ def main() -> int:
     ap.add_argument("--workers", type=int, nargs="+", default=[2],
                     help="inference worker processes with --inference process (IDA_STUDY_INFERENCE_WORKERS; "
                     "one run per value)")
-    ap.add_argument("--repeat", type=int, default=1, help="runs of each configuration, one after another "
+    ap.add_argument("--bots-nice", type=int, nargs="+", default=[0],
+                    help="nice value(s) of the bots' thread (0: the server's priority; one run per value)")
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each configuration, interleaved "
                     "(the machine's speed drifts between runs: repeats show the spread)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
     ap.add_argument("--tick-profile", action="store_true",
@@ -320,6 +354,8 @@ def main() -> int:
         return 0
     if any(not 1 <= n <= 500 for n in args.n) or not 1 <= args.seconds <= 600 or not 1 <= args.repeat <= 20:
         ap.error("--n must be within 1..500, --seconds within 1..600 and --repeat within 1..20")
+    if any(not 0 <= b <= 19 for b in args.bots_nice):
+        ap.error("--bots-nice values must be within 0..19")
     if args.tick_profile:
         for n in args.n:
             print(json.dumps(tick_profile(n)), flush=True)
@@ -328,10 +364,11 @@ def main() -> int:
     controller, source = _controller()  # the bots' expert (their surrogate pilots use its actor)
     env_step = bare_env_step_s()
     rows = []
-    configs = [(i, w) for i in args.inference for w in (args.workers if i == "process" else [0])]
-    runs = [(c, n, k) for c in configs for n in args.n for k in range(1, args.repeat + 1)]
-    for (inference, workers), n, run_no in runs:
-        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers)
+    configs = [(i, w, b) for i in args.inference for w in (args.workers if i == "process" else [0])
+               for b in args.bots_nice]
+    runs = [(c, n, k) for k in range(1, args.repeat + 1) for c in configs for n in args.n]
+    for (inference, workers, bots_nice), n, run_no in runs:
+        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers, bots_nice)
         s0, s1 = r["start"], r["end"]
         steps = s1["session_steps"]
         worker_cpu = s1["worker_cpu_s"] - s0["worker_cpu_s"]
@@ -341,6 +378,7 @@ def main() -> int:
             "run": run_no,
             "inference": f"{workers} worker process{'es' if workers > 1 else ''}" if workers else "thread",
             "n": n,
+            "bots_nice": bots_nice,
             "rate_median": float(np.median(rates)),
             "rate_min": float(rates.min()),
             "late_fraction": s1["late_fraction"],
@@ -401,15 +439,19 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         f"surrogate pilot bot on a real websocket, every step written to SQLite. Window: {args.seconds:g} s "
         f"per row after all sessions run. Bare env step: {meta['bare_env_step_us']:.1f} µs CPU.",
         "",
-        "| run | inference | sessions | steps/s per session (median / min) | late ticks | p50 / p99 tick ms "
-        "| p99 lateness ms | mean batch | input → frame ms p50 / p99 | server CPU / session-step "
+        "| run | inference | bots nice | sessions | steps/s per session (median / min) | late ticks "
+        "| of them lane busy | p50 / p99 tick ms | p50 / p99 simulator ms: wall / CPU | p99 lateness ms "
+        "| mean batch | input → frame ms p50 / p99 | server CPU / session-step "
         "| ratio to bare env step | CPU cores: server / inference workers / bots | load avg |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['run']} | {r['inference']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} | {100 * (r['late_fraction'] or 0):.2f} % "
-            f"({r['ticks']} ticks) | {r['tick_ms_p50']:.2f} / {r['tick_ms_p99']:.2f} | {r['lateness_ms_p99']:.2f} "
+            f"| {r['run']} | {r['inference']} | {r['bots_nice']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} "
+            f"| {100 * (r['late_fraction'] or 0):.2f} % ({r['ticks']} ticks) | {r['late_lane_busy']} "
+            f"| {r['tick_ms_p50']:.2f} / {r['tick_ms_p99']:.2f} "
+            f"| {r['sim_wall_ms_p50']:.1f} / {r['sim_wall_ms_p99']:.1f}; {r['sim_cpu_ms_p50']:.1f} / {r['sim_cpu_ms_p99']:.1f} "
+            f"| {r['lateness_ms_p99']:.2f} "
             f"| {r['batch_mean']:.1f} | {r['input_latency_ms_p50']:.1f} / {r['input_latency_ms_p99']:.1f} "
             f"| {r['cpu_per_step_us']:.0f} µs | {r['cpu_ratio']:.1f}× "
             f"| {r['server_cpu_cores']:.2f} / {r['worker_cpu_cores']:.2f} / {r['bots_cpu_cores']:.2f} "
@@ -417,7 +459,11 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         )
     lines += [
         "",
-        "Late tick: started more than half a period (10 ms at 50 steps/s) after it was due. Tick time: "
+        "Late tick: started more than half a period (10 ms at 50 steps/s) after it was due; *lane busy*: "
+        "of those, the ones whose lane's previous request was still in flight then (the worker was slow, "
+        "rather than the event loop late to wake). Simulator ms: one request in its worker, wall clock "
+        "and the worker's CPU time (wall well above CPU: it waited for a core). Bots nice: the nice value "
+        "of the bots' thread (0: the same priority as the server). Tick time: "
         "from the start of a tick to its frames being queued (the simulator's request: one batched "
         "`Controller.decide` per worker, the env steps; then the step rows handed to the writer "
         "thread). Where the simulator "

@@ -145,3 +145,17 @@ def test_a_worker_killed_mid_episode_closes_its_sessions_and_a_reconnect_finishe
     with Session(create_engine(settings.db)) as s:
         outcomes = [e.outcome for e in s.scalars(select(Episode).order_by(Episode.id))]
         assert outcomes[0] == "aborted" and outcomes[1] != "aborted" and len(outcomes) == 2
+
+
+def test_the_thread_simulator_sets_torchs_thread_count_on_its_own_thread():
+    """torch's thread settings are per thread: the tick thread gets the server's setting."""
+    import torch
+    from ida_study.app.game.sim import ThreadSimulator
+
+    before = torch.get_num_threads()
+    sim = ThreadSimulator(None, torch_threads=2)
+    try:
+        assert sim._pool.submit(torch.get_num_threads).result(timeout=10) == 2
+    finally:
+        sim.close()
+    assert torch.get_num_threads() == before  # the caller's thread is left as it was

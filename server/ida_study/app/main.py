@@ -35,7 +35,8 @@ def simulation_for(settings: Settings, *, with_controller: bool = True) -> Simul
     """The simulation ``settings.inference`` asks for, on ``settings.weights_dir`` (FileNotFoundError
     when the weights are missing), or with no controller (pilot mode only)."""
     if settings.inference == "thread":
-        return ThreadSimulator(load_controller(settings.weights_dir) if with_controller else None)
+        return ThreadSimulator(load_controller(settings.weights_dir) if with_controller else None,
+                               torch_threads=settings.torch_threads)
     return open_simulator_process(settings.weights_dir, workers=settings.inference_workers,
                                   torch_threads=settings.torch_threads, with_controller=with_controller)
 
@@ -50,7 +51,7 @@ def open_simulation(settings: Settings, controller: Controller | Simulation | No
     if controller is not None and hasattr(controller, "run"):
         return controller, False
     if controller is not None:
-        return ThreadSimulator(controller), True
+        return ThreadSimulator(controller, torch_threads=settings.torch_threads), True
     try:
         return simulation_for(settings), True
     except FileNotFoundError as exc:

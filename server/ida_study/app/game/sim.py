@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+import torch
 
 from ida_study.control import load_controller, torch_seed
 from ida_study.envs import GoalLunarLander
@@ -266,12 +267,17 @@ class Simulation(Protocol):
 
 
 class ThreadSimulator:
-    """A `Simulator` in the server process, computed on one worker thread (torch releases the GIL)."""
+    """A `Simulator` in the server process, computed on one worker thread (torch releases the GIL).
 
-    def __init__(self, controller: Controller | None) -> None:
+    ``torch_threads`` is set on that thread too, as the server sets it on its main thread: torch's
+    thread settings are per thread (in benchmarks/load.py, bots on a thread that had not set it used
+    0.77 cores for 5 sessions; 0.09 once it did)."""
+
+    def __init__(self, controller: Controller | None, torch_threads: int = 1) -> None:
         self.sim = Simulator(controller)
         self.has_controller = controller is not None
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ida-game-tick")
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="ida-game-tick",
+                                        initializer=torch.set_num_threads, initargs=(torch_threads,))
 
     async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
         req.seed = torch_seed(rng)
