@@ -73,6 +73,32 @@ def test_a_dead_child_raises_inference_error_and_the_next_call_starts_another():
         assert asyncio.run(go()) == ("echo", 1, 2) and w.restarts == 2
 
 
+def test_a_hung_child_times_out_is_killed_and_the_next_call_starts_another():
+    """A child that stays alive but does not answer: the call fails after ``timeout_s``, the child
+    is killed (not left running beside its replacement), and the next call gets a fresh one."""
+    with WorkerProcess(Echo, timeout_s=0.5) as w:
+        hung = w.pid
+        t0 = time.monotonic()
+        with pytest.raises(InferenceError, match="did not answer within 0.5 s"):
+            w.call("hang", 30)
+        assert time.monotonic() - t0 < 5
+        time.sleep(0.2)
+        with pytest.raises(ProcessLookupError):
+            os.kill(hung, 0)
+        assert w.call("echo", 1) == ("echo", 1, 1) and w.restarts == 1
+
+        async def go(method, *args):
+            return await w.call_async(method, *args)
+
+        hung = w.pid
+        with pytest.raises(InferenceError, match="did not answer"):
+            asyncio.run(go("hang", 30))
+        time.sleep(0.2)
+        with pytest.raises(ProcessLookupError):
+            os.kill(hung, 0)
+        assert asyncio.run(go("echo", 2)) == ("echo", 1, 2) and w.restarts == 2
+
+
 def test_a_start_failure_is_the_childs_own_error_and_close_is_idempotent():
     with pytest.raises(FileNotFoundError, match="/nowhere/expert.pt"):
         WorkerProcess(missing_weights).start()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 
 
 class Echo:
@@ -27,6 +28,9 @@ class Echo:
 
     def die(self) -> None:
         os._exit(3)
+
+    def hang(self, seconds: float) -> None:
+        time.sleep(seconds)  # a child that is alive but does not answer
 
 
 def missing_weights():
