@@ -20,15 +20,20 @@ def _row(t: int) -> dict:
             "advantage": None, "input_seq": None, "client_ts": None}
 
 
-def test_steps_are_flushed_within_a_second_and_before_the_episode_closes(tmp_path):
-    url = f"sqlite:///{tmp_path / 'w.db'}"
+def _block(url: str):
+    """A database with one participant and one block: (engine, participant id, block id)."""
     (pid, _token), = add_participants(url, 1)
     engine = make_engine(url)
     with Session(engine) as s, s.begin():
         block = Block(participant_id=pid, kind="test", index=0, condition_id="c", label="A", n_episodes=1)
         s.add(block)
         s.flush()
-        block_id = block.id
+        return engine, pid, block.id
+
+
+def test_steps_are_flushed_within_a_second_and_before_the_episode_closes(tmp_path):
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    engine, pid, block_id = _block(url)
     writer = GameWriter(engine, flush_s=0.5).start()
     reader = create_engine(url)  # another connection, as a crash-surviving reader would see the file
     try:
@@ -77,14 +82,9 @@ def test_the_compiled_step_insert_stores_what_cores_insert_stores(tmp_path):
 
     stored = {}
     for path in ("compiled", "core"):
-        url = f"sqlite:///{tmp_path / (path + '.db')}"
-        (pid, _token), = add_participants(url, 1)
-        engine = make_engine(url)
+        engine, pid, block_id = _block(f"sqlite:///{tmp_path / (path + '.db')}")
         with Session(engine) as s, s.begin():
-            block = Block(participant_id=pid, kind="test", index=0, condition_id="c", label="A", n_episodes=1)
-            s.add(block)
-            s.flush()
-            ep = Episode(participant_id=pid, block_id=block.id, index_in_block=0, condition_id="c", mode="ida", seed=1,
+            ep = Episode(participant_id=pid, block_id=block_id, index_in_block=0, condition_id="c", mode="ida", seed=1,
                          pad_x=0.0)
             s.add(ep)
             s.flush()
