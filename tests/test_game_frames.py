@@ -42,3 +42,32 @@ def test_frame_json_describes_the_env_state(show):
     assert frame["obs"] == pytest.approx(sim.sessions[s.key].obs.tolist(), abs=1e-5)
     assert ("intervened" in frame) is show and (not show or frame["intervened"] is False)  # pilot mode
     assert "mode" not in frame
+
+
+def test_the_step_row_puts_each_value_under_its_column():
+    """`_step` builds the row as a tuple in `STEP_FIELDS` (table) order; every value must land in
+    its own column."""
+    import time
+
+    from ida_study.app.models import STEP_FIELDS, Step
+
+    assert STEP_FIELDS == tuple(c.name for c in Step.__table__.columns)[2:]  # id, episode_id first
+    s = GameSession(1, replace(spec("pilot"), step_limit=300, steps_per_second=50), 1, 0, _NoWriter(),
+                    lambda msg: None, lambda job: None)
+    sim = Simulator(None)
+    s.start_episode()
+    s.on_reset(sim.handle(TickRequest(resets=[s.reset_in()])).resets[0], 0.0)
+    before = sim.sessions[s.key].obs.tolist()
+    s.set_input(PilotInput(7, 1234.5, 0.75, -0.6))
+    out = sim.handle(TickRequest(steps=[s.step_in()])).steps[0]
+    row = s.on_step(out).row
+    assert list(row) == list(STEP_FIELDS)
+    obs_cols = ["obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left",
+                "obs_leg_right", "obs_goal"]
+    assert [row[c] for c in obs_cols] == before  # the observation the action was chosen on
+    assert row["t"] == 0 and row["input_seq"] == 7 and row["client_ts"] == 1234.5
+    assert (row["pilot_main"], row["pilot_side"]) == pytest.approx((0.75, -0.6))
+    assert (row["exec_main"], row["exec_side"]) == pytest.approx((0.75, -0.6))  # pilot mode: the pilot's
+    assert row["copilot_main"] is None and row["copilot_side"] is None and row["advantage"] is None
+    assert row["intervened"] is False and row["reward"] == out.reward
+    assert abs(row["server_ts"] - time.time()) < 60

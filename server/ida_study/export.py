@@ -20,6 +20,7 @@ from sqlalchemy import JSON, DateTime, select
 from sqlalchemy.engine import Engine
 
 from ida_study.app.models import (
+    STEP_FIELDS,
     Answer,
     Block,
     Connection,
@@ -31,11 +32,7 @@ from ida_study.app.models import (
     Transition,
 )
 
-STEP_COLUMNS = [
-    "t", "obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left",
-    "obs_leg_right", "obs_goal", "pilot_main", "pilot_side", "copilot_main", "copilot_side",
-    "exec_main", "exec_side", "intervened", "advantage", "reward", "input_seq", "client_ts", "server_ts",
-]
+STEP_COLUMNS = list(STEP_FIELDS)  # every Step column but id and episode_id, in table order
 
 
 def _queries() -> dict[str, object]:

@@ -169,6 +169,11 @@ class Step(Base):
     __table_args__ = (Index("ix_steps_episode_t", "episode_id", "t"),)
 
 
+# The Step columns a step fills (all but ``id`` and ``episode_id``), in table order: the simulator
+# builds its row tuples in this order and the export writes these columns.
+STEP_FIELDS = tuple(c.name for c in Step.__table__.columns if c.name not in ("id", "episode_id"))
+
+
 class Answer(Base):
     __tablename__ = "answers"
     id: Mapped[int] = mapped_column(primary_key=True)

@@ -34,9 +34,9 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from ida_study.app.game.messages import PilotInput
-from ida_study.app.game.sim import STEP_FIELDS, ResetIn, ResetOut, SimSpec, StepIn, StepOut
+from ida_study.app.game.sim import ResetIn, ResetOut, SimSpec, StepIn, StepOut
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
-from ida_study.app.models import Block, Connection, Episode
+from ida_study.app.models import STEP_FIELDS, Block, Connection, Episode
 from ida_study.envs import CHUNK_W, N_CHUNKS, H, W
 from ida_study.study.blockspec import BlockSpec
 

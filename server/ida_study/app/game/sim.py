@@ -37,12 +37,6 @@ from ida_study.inference import InferenceError, WorkerProcess
 if TYPE_CHECKING:
     from ida_study.control import Controller
 
-# Step row columns, in the order of `StepOut.row` (the Step table's columns but episode_id).
-STEP_FIELDS = (
-    "t", "obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left", "obs_leg_right",
-    "obs_goal", "pilot_main", "pilot_side", "copilot_main", "copilot_side", "exec_main", "exec_side",
-    "intervened", "advantage", "reward", "input_seq", "client_ts", "server_ts",
-)
 
 # The frame message without its closing brace (see `frame_json`).
 _FRAME = (
