@@ -171,4 +171,5 @@ def test_admin_sees_live_game_sessions(tmp_path):
     assert seen is not None, "the session never showed up"
     sess = seen["sessions"][0]
     assert sess["block_kind"] == "practice" and sess["condition_id"] == "practice"
-    assert set(seen["ticks"]) >= {"ticks", "late_fraction", "tick_ms_p99"}
+    assert set(seen["ticks"]) >= {"ticks", "late_fraction", "late_lane_busy", "tick_ms_p99", "sim_wall_ms_p99",
+                                  "sim_cpu_ms_p99"}

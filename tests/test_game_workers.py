@@ -185,3 +185,17 @@ def test_the_thread_simulator_sets_torchs_thread_count_on_its_own_thread():
     finally:
         sim.close()
     assert torch.get_num_threads() == before  # the caller's thread is left as it was
+
+
+def test_tick_statistics_split_late_ticks_by_cause():
+    """A late tick whose lane's previous request was answered after the tick was due counts as
+    *lane busy*; one whose lane was free counts only as late (the event loop woke late)."""
+    from ida_study.app.game.hub import TickStats
+
+    stats = TickStats()
+    stats.tick(10.0, due_at=9.995, free_at=9.99, allowed=0.01, batch=25)  # 5 ms: on time
+    stats.tick(10.0, due_at=9.98, free_at=9.97, allowed=0.01, batch=25)  # 20 ms late, the lane was free
+    stats.tick(10.0, due_at=9.98, free_at=9.999, allowed=0.01, batch=25)  # 20 ms late, lane busy past due
+    summary = stats.summary()
+    assert summary["ticks"] == 3 and summary["late_ticks"] == 2 and summary["late_lane_busy"] == 1
+    assert summary["lateness_ms_p50"] == pytest.approx(20.0) and summary["batch_mean"] == 25

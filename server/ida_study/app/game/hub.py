@@ -161,6 +161,20 @@ class TickStats:
     def reset(self) -> None:
         self.__init__(self.durations.maxlen or 200_000)
 
+    def tick(self, start: float, due_at: float, free_at: float, allowed: float, batch: int) -> None:
+        """Count a tick that started at ``start``, was due at ``due_at``, and whose lane's previous
+        request was answered at ``free_at``. It is late when it started more than ``allowed``
+        seconds after it was due, and then *lane busy* when that request was still in flight by
+        then (the worker was slow, not the event loop late to wake)."""
+        self.ticks += 1
+        lateness = start - due_at
+        self.lateness.append(lateness)
+        self.batch.append(batch)
+        if lateness > allowed:
+            self.late_ticks += 1
+            if free_at > due_at + allowed:
+                self.late_lane_busy += 1
+
     def summary(self) -> dict:
         def pct(values: deque, q: float) -> float | None:
             return float(np.percentile(np.fromiter(values, float), q)) if values else None
@@ -343,15 +357,7 @@ class GameHub:
         previous request was answered.
         """
         stats = self.stats
-        stats.ticks += 1
-        lateness = now - due_at
-        stats.lateness.append(lateness)
-        stats.batch.append(len(due))
-        allowed = self.late_after * min(s.period for s in due)
-        if lateness > allowed:
-            stats.late_ticks += 1
-            if free_at > due_at + allowed:  # the worker was still busy, not the loop slow to wake
-                stats.late_lane_busy += 1
+        stats.tick(now, due_at, free_at, self.late_after * min(s.period for s in due), len(due))
         rows = []
         ended: list[tuple[GameSession, str]] = []
         for s, out in zip(due, computed, strict=True):
