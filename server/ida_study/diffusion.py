@@ -97,6 +97,7 @@ class DiffusionCopilot(nn.Module):
         self.cfg = cfg or DiffusionConfig()
         self.schedule = DDPMSchedule(self.cfg.T, self.cfg.beta_start, self.cfg.beta_end)
         self.net = NoisePredictor(self.cfg)
+        self._folded_cache: tuple = (None, [])  # (parameter versions, `_folded`'s tables) of the last build
 
     def loss(self, state: torch.Tensor, action: torch.Tensor, generator: torch.Generator | None = None):
         """Denoising loss E‖ε − ε_θ(√ᾱ_t a + √(1−ᾱ_t) ε, s̃, t)‖² with t uniform in 1..T."""
@@ -160,7 +161,7 @@ class DiffusionCopilot(nn.Module):
         if len(net.layers) != 3:  # the folded loop is written for the shipped depth
             raise NotImplementedError("the uniform fast path needs 3 hidden layers")
         version = tuple(p._version for p in net.parameters())
-        if getattr(self, "_folded_cache", (None, None))[0] == version:
+        if self._folded_cache[0] == version:
             return self._folded_cache[1]
         d_act = self.cfg.act_dim
         out = [()]

@@ -161,12 +161,16 @@ class TickStats:
     def reset(self) -> None:
         self.__init__(self.durations.maxlen or 200_000)
 
-    def tick(self, start: float, due_at: float, free_at: float, allowed: float, batch: int) -> None:
+    def tick(self, start: float, due_at: float, free_at: float, allowed: float, batch: int,
+             sim_wall: float = 0.0, sim_cpu: float = 0.0) -> None:
         """Count a tick that started at ``start``, was due at ``due_at``, and whose lane's previous
         request was answered at ``free_at``. It is late when it started more than ``allowed``
         seconds after it was due, and then *lane busy* when that request was still in flight by
-        then (the worker was slow, not the event loop late to wake)."""
+        then (the worker was slow, not the event loop late to wake). ``sim_wall`` / ``sim_cpu``:
+        the simulator's wall and CPU time for the tick's request."""
         self.ticks += 1
+        self.sim_wall.append(sim_wall)
+        self.sim_cpu.append(sim_cpu)
         lateness = start - due_at
         self.lateness.append(lateness)
         self.batch.append(batch)
@@ -176,8 +180,8 @@ class TickStats:
                 self.late_lane_busy += 1
 
     def summary(self) -> dict:
-        def pct(values: deque, q: float) -> float | None:
-            return float(np.percentile(np.fromiter(values, float), q)) if values else None
+        def ms(values: deque, q: float) -> float | None:  # the q-th percentile in milliseconds
+            return 1e3 * float(np.percentile(np.fromiter(values, float), q)) if values else None
 
         return {
             "ticks": self.ticks,
@@ -186,14 +190,10 @@ class TickStats:
             "late_lane_busy": self.late_lane_busy,
             "session_steps": self.session_steps,
             "skipped_steps": self.skipped_steps,
-            "tick_ms_p50": None if not self.durations else 1e3 * pct(self.durations, 50),
-            "tick_ms_p99": None if not self.durations else 1e3 * pct(self.durations, 99),
-            "lateness_ms_p50": None if not self.lateness else 1e3 * pct(self.lateness, 50),
-            "lateness_ms_p99": None if not self.lateness else 1e3 * pct(self.lateness, 99),
-            "sim_wall_ms_p50": None if not self.sim_wall else 1e3 * pct(self.sim_wall, 50),
-            "sim_wall_ms_p99": None if not self.sim_wall else 1e3 * pct(self.sim_wall, 99),
-            "sim_cpu_ms_p50": None if not self.sim_cpu else 1e3 * pct(self.sim_cpu, 50),
-            "sim_cpu_ms_p99": None if not self.sim_cpu else 1e3 * pct(self.sim_cpu, 99),
+            **{f"{name}_ms_p{q}": ms(values, q)
+               for name, values in (("tick", self.durations), ("lateness", self.lateness),
+                                    ("sim_wall", self.sim_wall), ("sim_cpu", self.sim_cpu))
+               for q in (50, 99)},
             "batch_mean": float(np.mean(np.fromiter(self.batch, float))) if self.batch else None,
         }
 
@@ -305,9 +305,7 @@ class GameHub:
             reply: TickReply = await self.sim.run(req, self.rng)  # a dead worker answers each session with the error
             self._publish_resets(resets, reply.resets, time.monotonic())
             if due:
-                self.stats.sim_wall.append(reply.wall_s)
-                self.stats.sim_cpu.append(reply.cpu_s)
-                self._publish(due, reply.steps, now, min(s.next_due for s in due), free_at, t0)
+                self._publish(due, reply, now, min(s.next_due for s in due), free_at, t0)
         except Exception:  # never let one bad tick end the game for everyone
             log.exception("game tick failed")
         finally:
@@ -349,7 +347,7 @@ class GameHub:
             elif s.phase is Phase.RESETTING:  # else it was detached meanwhile
                 s.on_reset(out, now)
 
-    def _publish(self, due: list[GameSession], computed: list, now: float, due_at: float, free_at: float,
+    def _publish(self, due: list[GameSession], reply: TickReply, now: float, due_at: float, free_at: float,
                  t0: float) -> None:
         """Back on the loop: queue rows (before episodes close), send frames, close ended episodes.
 
@@ -357,10 +355,11 @@ class GameHub:
         previous request was answered.
         """
         stats = self.stats
-        stats.tick(now, due_at, free_at, self.late_after * min(s.period for s in due), len(due))
+        stats.tick(now, due_at, free_at, self.late_after * min(s.period for s in due), len(due),
+                   reply.wall_s, reply.cpu_s)
         rows = []
         ended: list[tuple[GameSession, str]] = []
-        for s, out in zip(due, computed, strict=True):
+        for s, out in zip(due, reply.steps, strict=True):
             if isinstance(out, BaseException):
                 log.error("stepping participant %s failed", s.participant_id, exc_info=out)
                 self._fail(s, "the game hit an internal error; please reload the page")

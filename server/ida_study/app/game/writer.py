@@ -24,7 +24,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from ida_study.app.db import session_factory
-from ida_study.app.models import Step
+from ida_study.app.models import STEP_FIELDS, Step
 
 log = logging.getLogger("ida_study.game.writer")
 T = TypeVar("T")
@@ -171,7 +171,7 @@ class _StepInsert:
     def __init__(self, dialect) -> None:
         self.stmt = insert(Step.__table__)
         self.sql: str | None = None
-        columns = [c.name for c in Step.__table__.columns if c.name != "id"]
+        columns = ["episode_id", *STEP_FIELDS]
         compiled = self.stmt.compile(dialect=dialect, column_keys=columns)
         if dialect.positional and compiled.positiontup and set(compiled.positiontup) == set(columns):
             order = list(compiled.positiontup)
