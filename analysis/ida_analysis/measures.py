@@ -59,6 +59,8 @@ class StudyData:
     steps_per_second: float = 50.0
     step_limit: int | None = None
     on_missing: str = "error"  # a missing participant × condition cell: "error" or "drop"
+    episodes: pd.DataFrame | None = None  # counted test episodes (EPISODE_COLUMNS); None for CSV input
+    design_orders: list[list[str]] | None = None  # the protocol's condition orders (its order table)
 
 
 # -- database ------------------------------------------------------------------------------------
@@ -114,9 +116,40 @@ def measures_from_db(engine: Engine, protocol: str | None = None) -> StudyData:
 def measures_from_tables(
     tables: dict[str, pd.DataFrame], protocol: str | None = None, source: str = "database"
 ) -> StudyData:
-    """Per participant × condition measures from the study tables (see `load_tables`)."""
-    pv = tables["protocol_versions"]
-    parts = tables["participants"]
+    """Per participant × condition measures from the study tables (see `load_tables`).
+
+    The phases, each a named step below: choose the protocol and its completed participants;
+    keep their counted test episodes; name the conditions; the episode measures; the
+    questionnaire measures; the per-participant table; the episode table and IDA steps."""
+    exclusions: list[str] = []
+    notes: list[str] = []
+    protocol, included = _completed_participants(tables["participants"], protocol, source, exclusions)
+    pids = set(included["id"].tolist())
+    snap_row = tables["protocol_versions"]
+    snap_row = snap_row[snap_row["name"] == protocol].sort_values("protocol_version_id").iloc[-1]
+    conds, timing = _protocol_conditions(str(snap_row["snapshot"]))
+    eps, counted = _test_episodes(tables["episodes"], pids, source, exclusions)
+    cond_ids, names_map = _condition_names(conds, eps, counted)
+
+    rows, measures = episode_measures(counted, notes)
+    q_rows, q_measures, likert = _questionnaire_measures(tables["answers"], pids, notes)
+    rows += q_rows
+    measures.update(q_measures)
+    tidy = _tidy_table(rows, cond_ids, notes)
+    per = _participant_table(tidy, measures, eps, included)
+    return StudyData(
+        tidy=tidy, measures=measures, conditions=cond_ids, condition_names=names_map,
+        source=f"{source}, protocol {protocol}", exclusions=exclusions, notes=notes, participants=per,
+        likert=likert, steps=_ida_steps(tables["steps"], counted),
+        steps_per_second=float(timing.get("steps_per_second", 50)),
+        step_limit=int(timing["step_limit"]) if "step_limit" in timing else None, on_missing="drop",
+        episodes=_episode_table(counted, included, cond_ids), design_orders=_design_orders(str(snap_row["snapshot"])),
+    )
+
+
+def _completed_participants(parts: pd.DataFrame, protocol: str | None, source: str,
+                            exclusions: list[str]) -> tuple[str, pd.DataFrame]:
+    """The protocol to analyse and its completed participants; says who was left out and why."""
     if parts.empty:
         raise AnalysisError(f"{source}: the database has no participants")
     parts = parts.rename(columns={"participant_id": "id", "protocol_version": "version"})
@@ -131,15 +164,11 @@ def measures_from_tables(
                             f"protocols in the database: {', '.join(names) or 'none'}")
     parts = parts[parts["protocol_name"] == protocol]
     versions = sorted(parts["version"].astype(str).unique())
-
-    exclusions: list[str] = []
-    notes: list[str] = []
     status_counts = parts["status"].value_counts().to_dict()
-    n_total = len(parts)
     excluded = parts[parts["status"] == "excluded"]
     incomplete = parts[~parts["status"].isin(["completed", "excluded"])]
     included = parts[parts["status"] == "completed"]
-    exclusions.append(f"{n_total} participants ran protocol {protocol!r} (version"
+    exclusions.append(f"{len(parts)} participants ran protocol {protocol!r} (version"
                       f"{'s' if len(versions) > 1 else ''} {', '.join(versions)}): "
                       + ", ".join(f"{v} {k}" for k, v in sorted(status_counts.items())) + ".")
     if len(excluded):
@@ -151,12 +180,13 @@ def measures_from_tables(
     if included.empty:
         raise AnalysisError(f"{source}: protocol {protocol!r} has no completed, non-excluded participants "
                             f"(statuses: {status_counts})")
-    pids = set(included["id"].tolist())
+    return protocol, included
 
-    # Conditions: protocol order from the newest snapshot, else as they appear in the episodes.
-    snap_row = pv[pv["name"] == protocol].sort_values("protocol_version_id").iloc[-1]
-    conds, timing = _protocol_conditions(str(snap_row["snapshot"]))
-    eps = tables["episodes"]
+
+def _test_episodes(eps: pd.DataFrame, pids: set, source: str,
+                   exclusions: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(finished test episodes incl. aborted ones, counted episodes): practice, unfinished and
+    aborted episodes are left out and counted."""
     eps = eps[eps["participant_id"].isin(pids)].copy()
     n_practice = int(eps["is_practice"].astype(bool).sum())
     eps = eps[~eps["is_practice"].astype(bool)]
@@ -173,7 +203,11 @@ def measures_from_tables(
     if counted.empty:
         raise AnalysisError(f"{source}: no finished test episodes for the included participants")
     exclusions.append(f"Counted: {len(counted)} test episodes of {len(pids)} completed participants.")
+    return eps, counted
 
+
+def _condition_names(conds: list[dict], eps: pd.DataFrame, counted: pd.DataFrame) -> tuple[list[str], dict]:
+    """Condition ids in protocol order (then any others the episodes name), and their descriptions."""
     cond_ids = [str(c["id"]) for c in conds]
     for c in sorted(set(eps["condition_id"]) - set(cond_ids)):
         cond_ids.append(c)
@@ -192,16 +226,21 @@ def measures_from_tables(
         if mode != "pilot" and gammas.get(c):
             bits.append("γ=" + "/".join(f"{g:g}" for g in gammas[c]))
         names_map[c] = f"{c} ({', '.join(bits)})"
+    return cond_ids, names_map
 
-    # Episode measures.
-    rows = []
+
+def episode_measures(counted: pd.DataFrame, notes: list[str]) -> tuple[list[tuple], dict[str, Measure]]:
+    """Tidy rows (participant, condition, measure, value) of the episode measures: outcome rates,
+    mean return and length, and the intervention rate of IDA conditions. ``counted`` has the
+    export's episode columns (participant_id, condition_id, mode, outcome, total_return, steps,
+    interventions); `ida_analysis.power` feeds simulated episodes through the same function."""
+    rows: list[tuple] = []
     measures: dict[str, Measure] = {}
     for mid, label in OUTCOME_RATES.values():
         measures[mid] = Measure(mid, label, "rate")
     measures["mean_return"] = Measure("mean_return", "mean return", "mean")
     measures["mean_length"] = Measure("mean_length", "mean episode length (steps)", "mean")
-    grouped = counted.groupby(["participant_id", "condition_id"])
-    for (pid, cid), g in grouped:
+    for (pid, cid), g in counted.groupby(["participant_id", "condition_id"]):
         n = len(g)
         for outcome, (mid, _) in OUTCOME_RATES.items():
             rows.append((pid, cid, mid, float((g["outcome"] == outcome).sum()) / n))
@@ -216,28 +255,50 @@ def measures_from_tables(
                                                 "intervention")
         notes.append("Intervention rate exists only for IDA conditions; it is compared between IDA "
                      "conditions when there are two or more.")
+    return rows, measures
 
-    # Questionnaire measures.
-    ans = tables["answers"]
-    ans = ans[ans["participant_id"].isin(pids)]
-    likert = ans[ans["kind"] == "likert"].copy()
-    likert_rows = []
-    n_unpaired = 0
-    for item_id, g in likert.groupby("item_id", sort=False):
+
+LIKERT_COLUMNS = ["participant", "condition", "item_id", "value", "scale_min", "scale_max", "wording", "anchors"]
+
+
+def likert_answers(answers: pd.DataFrame) -> pd.DataFrame:
+    """Every Likert answer of the answers table as one row (LIKERT_COLUMNS, plus questionnaire
+    and block_index); the condition is None for final-questionnaire items. The one place that
+    reads how a Likert answer is stored."""
+    lk = answers[answers["kind"] == "likert"]
+    out = pd.DataFrame({
+        "participant": lk["participant_id"].astype(str),
+        "condition": lk["condition_id"].where(lk["condition_id"].notna(), None),
+        "item_id": lk["item_id"].astype(str),
+        "value": lk["value"].astype(float),
+        "scale_min": lk["scale_min"].map(_int_or_none),
+        "scale_max": lk["scale_max"].map(_int_or_none),
+        "wording": lk["wording"].astype(str),
+        "anchors": lk["anchors"].map(lambda a: _json(a) if isinstance(_json(a), dict) else None),
+        "questionnaire": lk["questionnaire"],
+        "block_index": lk["block_index"],
+    })
+    return out.reset_index(drop=True)
+
+
+def _questionnaire_measures(answers: pd.DataFrame, pids: set, notes: list[str]
+                            ) -> tuple[list[tuple], dict[str, Measure], pd.DataFrame]:
+    """Tidy rows of the block Likert items (per condition; the mean over a condition's blocks) and
+    of the final ranking, their measures, and the Likert answers tied to a condition."""
+    ans = answers[answers["participant_id"].isin(pids)]
+    rows: list[tuple] = []
+    measures: dict[str, Measure] = {}
+    lk = likert_answers(ans)
+    with_cond = lk[lk["condition"].notna()]
+    for item_id, g in lk.groupby("item_id", sort=False):
         first = g.iloc[0]
         mid = f"likert:{item_id}"
         measures[mid] = Measure(mid, f"Likert item “{item_id}”", "likert", str(first["wording"]),
                                 _int_or_none(first["scale_min"]), _int_or_none(first["scale_max"]))
-        with_cond = g[g["condition_id"].notna()]
-        n_unpaired += len(g) - len(with_cond)
-        for (pid, cid), gg in with_cond.groupby(["participant_id", "condition_id"]):
+        for (pid, cid), gg in g[g["condition"].notna()].groupby(["participant", "condition"]):
             # A condition run in several blocks has several answers: their mean is the participant's value.
-            value = float(gg["value"].astype(float).mean())
-            rows.append((pid, cid, mid, value))
-        for _, a in with_cond.iterrows():
-            likert_rows.append((str(a["participant_id"]), a["condition_id"], item_id, float(a["value"]),
-                                _int_or_none(a["scale_min"]), _int_or_none(a["scale_max"]), str(a["wording"]),
-                                _json(a["anchors"]) if isinstance(_json(a["anchors"]), dict) else None))
+            rows.append((pid, cid, mid, float(gg["value"].mean())))
+    n_unpaired = len(lk) - len(with_cond)
     if n_unpaired:
         notes.append(f"{n_unpaired} Likert answer(s) not tied to a condition (final questionnaire) are not "
                      "compared between conditions.")
@@ -250,17 +311,27 @@ def measures_from_tables(
             if cid is None or (isinstance(cid, float) and math.isnan(cid)):
                 continue
             rows.append((a["participant_id"], str(cid), mid, float(a["value"])))
+    return rows, measures, with_cond[LIKERT_COLUMNS].reset_index(drop=True)
 
+
+def _tidy_table(rows: list[tuple], cond_ids: list[str], notes: list[str]) -> pd.DataFrame:
+    """The tidy table; a value given twice (a resubmitted questionnaire) keeps the later one."""
     tidy = pd.DataFrame(rows, columns=list(TIDY_COLUMNS))
     tidy["participant"] = tidy["participant"].astype(str)
     dup = tidy.duplicated(["participant", "condition", "measure"], keep="last")
     if dup.any():
-        # A questionnaire stored twice (e.g. a resubmission): the later answer counts.
         notes.append(f"{int(dup.sum())} repeated answer(s) replaced by the participant's later answer.")
         tidy = tidy[~dup]
-    tidy = tidy[tidy["condition"].isin(cond_ids)]
+    return tidy[tidy["condition"].isin(cond_ids)].reset_index(drop=True)
 
-    # participants.csv: one row per participant × condition with episode counts and every measure.
+
+def _order_text(v: object) -> str:
+    return " ".join(_json(v)) if isinstance(_json(v), list) else str(v)
+
+
+def _participant_table(tidy: pd.DataFrame, measures: dict[str, Measure], eps: pd.DataFrame,
+                       included: pd.DataFrame) -> pd.DataFrame:
+    """participants.csv: one row per participant × condition with episode counts and every measure."""
     counts = eps.groupby(["participant_id", "condition_id"])["outcome"].agg(
         n_episodes=lambda s: int((s != "aborted").sum()), n_aborted=lambda s: int((s == "aborted").sum())
     ).reset_index().rename(columns={"participant_id": "participant", "condition_id": "condition"})
@@ -270,26 +341,55 @@ def measures_from_tables(
     wide.columns.name = None
     meta = included[["id", "order_index", "condition_order"]].rename(columns={"id": "participant"})
     meta["participant"] = meta["participant"].astype(str)
-    meta["condition_order"] = meta["condition_order"].map(
-        lambda v: " ".join(_json(v)) if isinstance(_json(v), list) else str(v))
+    meta["condition_order"] = meta["condition_order"].map(_order_text)
     per = meta.merge(counts, on="participant", how="left").merge(wide, on=["participant", "condition"], how="left")
     measure_cols = [m for m in measures if m in per.columns]
-    per = per[["participant", "order_index", "condition_order", "condition", "n_episodes", "n_aborted", *measure_cols]]
+    return per[["participant", "order_index", "condition_order", "condition", "n_episodes", "n_aborted",
+                *measure_cols]]
 
-    # Steps of IDA episodes, for the intervention plots.
-    steps = tables["steps"]
+
+EPISODE_COLUMNS = ["participant", "condition", "order", "position", "index_in_block", "mode", "outcome",
+                   "success", "total_return", "steps"]
+
+
+def _episode_table(counted: pd.DataFrame, included: pd.DataFrame, cond_ids: list[str]) -> pd.DataFrame:
+    """One row per counted test episode (EPISODE_COLUMNS): the block's position in the participant's
+    sequence (1 = first test block), the episode's index in its block (1 = first), its outcome."""
+    orders = dict(zip(included["id"].astype(str), included["condition_order"].map(_order_text), strict=True))
+    ep = counted[counted["condition_id"].isin(cond_ids)]
+    out = pd.DataFrame({
+        "participant": ep["participant_id"].astype(str),
+        "condition": ep["condition_id"].astype(str),
+        "position": ep["block_index"].astype(int) + 1,
+        "index_in_block": ep["index_in_block"].astype(int) + 1,
+        "mode": ep["mode"],
+        "outcome": ep["outcome"],
+        "success": (ep["outcome"] == "landed").astype(int),
+        "total_return": ep["total_return"].astype(float),
+        "steps": ep["steps"].astype(int),
+    })
+    out.insert(2, "order", out["participant"].map(orders))
+    return out.reset_index(drop=True)
+
+
+def _design_orders(snapshot: str) -> list[list[str]] | None:
+    """The protocol's table of condition orders (one row per order), or None if the snapshot is not
+    a valid protocol."""
+    from ida_study.study.counterbalance import order_table
+    from ida_study.study.protocol import protocol_from_snapshot
+
+    try:
+        return order_table(protocol_from_snapshot(snapshot))
+    except Exception:  # noqa: BLE001 - an old or hand-made snapshot: the report then says nothing on design
+        return None
+
+
+def _ida_steps(steps: pd.DataFrame, counted: pd.DataFrame) -> pd.DataFrame:
+    """Steps of the counted IDA episodes, for the intervention plots."""
     ida = counted[counted["mode"] == "ida"][["episode_id", "condition_id", "participant_id"]]
     steps = steps.merge(ida.rename(columns={"condition_id": "condition"}), on="episode_id")
     steps["intervened"] = steps["intervened"].astype(bool)
-
-    return StudyData(
-        tidy=tidy.reset_index(drop=True), measures=measures, conditions=cond_ids, condition_names=names_map,
-        source=f"{source}, protocol {protocol}", exclusions=exclusions, notes=notes, participants=per,
-        likert=pd.DataFrame(likert_rows, columns=["participant", "condition", "item_id", "value",
-                                                  "scale_min", "scale_max", "wording", "anchors"]),
-        steps=steps, steps_per_second=float(timing.get("steps_per_second", 50)),
-        step_limit=int(timing["step_limit"]) if "step_limit" in timing else None, on_missing="drop",
-    )
+    return steps
 
 
 def _int_or_none(v: object) -> int | None:
