@@ -16,7 +16,6 @@ import math
 import re
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
-from itertools import combinations
 from pathlib import Path
 
 import matplotlib
@@ -34,10 +33,9 @@ from ida_analysis.stats import (  # noqa: E402
     AnalysisError,
     WilcoxonOptions,
     friedman,
-    holm,
     mean_se,
     median_iqr,
-    wilcoxon_paired,
+    pairwise_wilcoxon,
 )
 
 TEST_COLUMNS = [
@@ -115,8 +113,10 @@ def analyze(data: StudyData, options: WilcoxonOptions | None = None) -> Analysis
             continue
         conds = list(wide.columns)
         rows = []
-        for a, b in combinations(conds, 2):
-            res = wilcoxon_paired(wide[a].to_numpy(), wide[b].to_numpy(), opt)
+        family = pairwise_wilcoxon(wide.to_numpy(float), opt)
+        n_family = sum(not math.isnan(res.p_value) for _, _, res, _ in family)
+        for i, j, res, p_holm in family:
+            a, b = conds[i], conds[j]
             ma, q1a, q3a, ia = median_iqr(wide[a])
             mb, q1b, q3b, ib = median_iqr(wide[b])
             rows.append(dict(
@@ -124,16 +124,11 @@ def analyze(data: StudyData, options: WilcoxonOptions | None = None) -> Analysis
                 n_nonzero=res.n_nonzero, n_zero=res.n_zero, ties=res.ties, median_a=ma, q1_a=q1a,
                 q3_a=q3a, iqr_a=ia, median_b=mb, q1_b=q1b, q3_b=q3b, iqr_b=ib, statistic=res.v,
                 statistic_name="V (sum of ranks of positive a−b)", v_minus=res.v_minus, w_min=res.w,
-                z=res.z, p_value=res.p_value, p_holm=np.nan, holm_family_size=0,
+                z=res.z, p_value=res.p_value, p_holm=p_holm, holm_family_size=n_family,
                 rank_biserial=res.rank_biserial, r=res.r, r_n=res.r_n_value, method=res.method,
                 zero_method=opt.zero_method, correction=opt.correction, alternative=opt.alternative,
                 note=res.note,
             ))
-        adj = holm([r["p_value"] for r in rows])
-        family = int(np.sum(~np.isnan([r["p_value"] for r in rows])))
-        for r, ph in zip(rows, adj, strict=True):
-            r["p_holm"] = float(ph)
-            r["holm_family_size"] = family
         test_rows.extend(rows)
         if len(conds) >= 3:
             fr = friedman(wide.to_numpy())

@@ -212,6 +212,20 @@ def holm(p_values: Sequence[float]) -> np.ndarray:
     return out
 
 
+def pairwise_wilcoxon(
+    table: np.ndarray, options: WilcoxonOptions | None = None
+) -> list[tuple[int, int, WilcoxonResult, float]]:
+    """Every pair (i < j) of the columns of an (n participants × k conditions) table: the paired
+    test of column i − column j and its Holm-adjusted p across the k(k−1)/2 pairs (the report's
+    family: one measure). Returns (i, j, result, p_holm) in column-pair order. The report and the
+    power planner (`ida_analysis.power`) both call this, so they run the same tests."""
+    y = np.asarray(table, dtype=float)
+    pairs = [(i, j) for i in range(y.shape[1]) for j in range(i + 1, y.shape[1])]
+    results = [wilcoxon_paired(y[:, i], y[:, j], options) for i, j in pairs]
+    adj = holm([r.p_value for r in results])
+    return [(i, j, r, float(ph)) for (i, j), r, ph in zip(pairs, results, adj, strict=True)]
+
+
 @dataclass(frozen=True)
 class FriedmanResult:
     n: int  # participants (blocks)

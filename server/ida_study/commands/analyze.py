@@ -25,6 +25,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--csv", type=Path, help="tidy CSV with columns participant, condition, measure, value")
     p.add_argument("--out", type=Path, required=True, help="directory for the report files (created)")
     p.add_argument("--protocol", help="protocol name (needed when the database holds several)")
+    add_test_options(p)
+    p.set_defaults(func=run)
+
+
+def add_test_options(p: argparse.ArgumentParser) -> None:
+    """The Wilcoxon options (shared with `ida-study plan`, which runs the same tests)."""
     p.add_argument("--zero-method", choices=("wilcox", "pratt", "zsplit"), default="wilcox",
                    help="zero differences: wilcox drops them (R, default)")
     p.add_argument("--no-correction", action="store_true",
@@ -36,14 +42,20 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="significant digits of differences before ranking (default 12; 'inf' = raw)")
     p.add_argument("--r-n", choices=("nonzero", "pairs", "observations"), default="nonzero",
                    help="N in r = Z/sqrt(N) (default: non-zero pairs)")
-    p.set_defaults(func=run)
+
+
+def options_from_args(args: argparse.Namespace):
+    """WilcoxonOptions from the options `add_test_options` added."""
+    from ida_analysis import WilcoxonOptions
+
+    return WilcoxonOptions(zero_method=args.zero_method, correction=not args.no_correction, method=args.method,
+                           alternative=args.alternative, digits_rank=args.digits_rank, r_n=args.r_n)
 
 
 def run(args: argparse.Namespace) -> int:
     """Build the report; bad input prints one clear line and exits 2."""
     from ida_analysis import (
         AnalysisError,
-        WilcoxonOptions,
         analyze,
         measures_from_csv,
         measures_from_db,
@@ -51,9 +63,7 @@ def run(args: argparse.Namespace) -> int:
     )
 
     try:
-        options = WilcoxonOptions(zero_method=args.zero_method, correction=not args.no_correction,
-                                  method=args.method, alternative=args.alternative,
-                                  digits_rank=args.digits_rank, r_n=args.r_n)
+        options = options_from_args(args)
         if args.csv is not None:
             if args.protocol:
                 raise AnalysisError("--protocol applies to --db only; a tidy CSV holds one study")
