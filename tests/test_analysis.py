@@ -40,7 +40,9 @@ def report_dir(study_db, tmp_path_factory) -> Path:
 
 def test_report_files_and_columns(report_dir):
     for name in ("tests.csv", "participants.csv", "descriptives.csv", "friedman.csv", "report.md", "report.html",
-                 "options.json", "plots/paired_rates.png", "plots/likert.png", "plots/interventions.png"):
+                 "options.json", "plots/paired_rates.png", "plots/likert.png", "plots/interventions.png",
+                 "plots/paired_questionnaire.png", "plots/learning.png", "order_counts.csv", "positions.csv",
+                 "position_tests.csv", "condition_position.csv", "learning.csv", "model.csv"):
         assert (report_dir / name).stat().st_size > 0, name
     tests = pd.read_csv(report_dir / "tests.csv")
     for col in ("measure", "condition_a", "condition_b", "n", "n_nonzero", "statistic", "p_value", "p_holm",

@@ -36,7 +36,7 @@ def test_report_html_shows_every_plot(tmp_path):
         page = browser.new_page(viewport={"width": 1200, "height": 900})
         page.goto(alone.as_uri())
         sizes = page.evaluate("Array.from(document.images).map(i => [i.complete, i.naturalWidth])")
-        assert len(sizes) == 4 and all(done and width > 300 for done, width in sizes)
+        assert len(sizes) == 6 and all(done and width > 300 for done, width in sizes)
         assert page.locator("h1").inner_text() == "Study report"
         assert page.locator("table").count() >= 5
         ARTIFACTS.mkdir(exist_ok=True)

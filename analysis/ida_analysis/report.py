@@ -28,6 +28,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 import scipy  # noqa: E402
 
+from ida_analysis.episodes import EpisodeChecks, episode_checks  # noqa: E402
 from ida_analysis.measures import StudyData  # noqa: E402
 from ida_analysis.stats import (  # noqa: E402
     AnalysisError,
@@ -55,6 +56,7 @@ class AnalysisResult:
     friedman: pd.DataFrame
     skipped: list[str] = field(default_factory=list)  # measures not tested, with the reason
     dropped: list[str] = field(default_factory=list)  # participants left out of a measure, with why
+    episodes: EpisodeChecks | None = None  # order/learning effects and the episode model (database input)
 
 
 def _wide(data: StudyData, measure: str, skipped: list[str], dropped: list[str]) -> pd.DataFrame | None:
@@ -139,7 +141,10 @@ def analyze(data: StudyData, options: WilcoxonOptions | None = None) -> Analysis
                                             "q3", "iqr", "mean", "se"])
     fr = pd.DataFrame(fr_rows, columns=["measure", "measure_label", "conditions", "n", "k", "chi_squared",
                                         "df", "p_value"])
-    return AnalysisResult(data, opt, tests, desc, fr, skipped, dropped)
+    checks = None
+    if data.episodes is not None and not data.episodes.empty:
+        checks = episode_checks(data.episodes, data.conditions, data.design_orders, opt)
+    return AnalysisResult(data, opt, tests, desc, fr, skipped, dropped, checks)
 
 
 # -- formatting ----------------------------------------------------------------------------------
@@ -216,6 +221,13 @@ def _paired_plot(result: AnalysisResult, kinds: tuple[str, ...], title: str, pat
         values = wide.to_numpy(float)
         if data.measures[mid].kind in ("rate", "intervention") and np.nanmin(values) >= 0 and np.nanmax(values) <= 1:
             ax.set_ylim(-0.05, 1.05)
+        meas = data.measures[mid]
+        if meas.kind == "likert" and meas.scale_min is not None and meas.scale_max is not None:
+            ax.set_ylim(meas.scale_min - 0.3, meas.scale_max + 0.3)
+            ax.set_yticks(range(meas.scale_min, meas.scale_max + 1))
+        elif meas.kind == "ranking":
+            ax.set_yticks(range(1, len(conds) + 1))
+            ax.set_ylim(len(conds) + 0.3, 0.7)  # rank 1 (best) on top
         ax.grid(axis="y", alpha=0.3)
     for ax in list(axes.flat)[len(mids):]:
         ax.axis("off")
@@ -230,59 +242,79 @@ def _paired_plot(result: AnalysisResult, kinds: tuple[str, ...], title: str, pat
     return True
 
 
-def _likert_plot(result: AnalysisResult, path: Path) -> bool:
+def _likert_frame(result: AnalysisResult) -> pd.DataFrame | None:
+    """Every Likert answer tied to a condition (participant, condition, item_id, value, scale_min,
+    scale_max[, anchors]); for CSV input rebuilt from the tidy likert:* values, on the scale their
+    values span."""
     lk = result.data.likert
-    if lk is None or lk.empty:
-        # CSV input: rebuild answers from the tidy likert:* measures (one value each).
-        rows = result.data.tidy[result.data.tidy["measure"].str.startswith("likert:")]
-        if rows.empty:
-            return False
-        lk = pd.DataFrame({"participant": rows["participant"], "condition": rows["condition"],
-                           "item_id": rows["measure"].str.removeprefix("likert:"), "value": rows["value"],
-                           "scale_min": np.floor(rows["value"].min()), "scale_max": np.ceil(rows["value"].max())})
+    if lk is not None and not lk.empty:
+        return lk
+    rows = result.data.tidy[result.data.tidy["measure"].str.startswith("likert:")]
+    if rows.empty:
+        return None
+    return pd.DataFrame({"participant": rows["participant"], "condition": rows["condition"],
+                         "item_id": rows["measure"].str.removeprefix("likert:"), "value": rows["value"],
+                         "scale_min": np.floor(rows["value"].min()), "scale_max": np.ceil(rows["value"].max())})
+
+
+def _likert_plot(result: AnalysisResult, path: Path) -> bool:
+    """Diverging stacked bars: one panel per condition (columns) and answer scale (rows), every item
+    of that scale in every panel in the same order, one colour per answer level throughout."""
+    lk = _likert_frame(result)
+    if lk is None:
+        return False
+    lk = lk.copy()
+    lk["lo"] = lk["scale_min"].astype(float).fillna(np.floor(lk["value"].min())).astype(int)
+    lk["hi"] = lk["scale_max"].astype(float).fillna(np.ceil(lk["value"].max())).astype(int)
     items = list(dict.fromkeys(lk["item_id"]))
     conds = [c for c in result.data.conditions if c in set(lk["condition"])]
-    lo = int(np.nanmin(lk["scale_min"].astype(float))) if lk["scale_min"].notna().any() else int(lk["value"].min())
-    hi = int(np.nanmax(lk["scale_max"].astype(float))) if lk["scale_max"].notna().any() else int(lk["value"].max())
-    levels = list(range(lo, hi + 1))
-    mid = (lo + hi) / 2
-    colors = plt.get_cmap("RdBu")(np.linspace(0.08, 0.92, len(levels)))
-    if len(levels) % 2 == 1:
-        colors[len(levels) // 2] = (0.82, 0.82, 0.82, 1.0)  # neutral: grey, visible on white
-    labels, shares = [], []
-    for item in items:
-        for c in conds:
-            v = lk[(lk["item_id"] == item) & (lk["condition"] == c)]["value"].round().astype(int)
-            if v.empty:
-                continue
-            labels.append(f"{item} · {c} (n={len(v)})")
-            shares.append([100.0 * float((v == lv).sum()) / len(v) for lv in levels])
-    if not labels:
+    scales = sorted({(int(a), int(b)) for a, b in zip(lk["lo"], lk["hi"], strict=True)})
+    by_scale = {sc: [i for i in items if ((lk["item_id"] == i) & (lk["lo"] == sc[0]) & (lk["hi"] == sc[1])).any()]
+                for sc in scales}
+    if not conds or not items:
         return False
-    shares_a = np.array(shares)
-    fig, ax = plt.subplots(figsize=(9, 0.42 * len(labels) + 1.6))
-    ys = np.arange(len(labels))[::-1]
-    # Disagreeing levels stack leftwards from 0, agreeing ones rightwards; a neutral middle level
-    # is split half on each side, the usual diverging layout.
-    left = np.zeros(len(labels))
-    for i, lv in enumerate(levels):
-        if lv < mid:
-            left -= shares_a[:, i]
-        elif lv == mid:
-            left -= shares_a[:, i] / 2
-    for i, lv in enumerate(levels):
-        ax.barh(ys, shares_a[:, i], left=left, color=colors[i], edgecolor="white", height=0.7,
-                label=str(lv))
-        left = left + shares_a[:, i]
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_yticks(ys, labels, fontsize=8)
-    ax.set_xlabel("% of answers (left of 0: below the scale midpoint, right: above)")
-    lim = max(100.0, float(np.abs(ax.get_xlim()).max()))
-    ax.set_xlim(-lim, lim)
-    anchors = _likert_anchors(lk, lo, hi)
-    ax.legend(title="answer" + (f" ({anchors})" if anchors else ""), ncol=len(levels), fontsize=7,
-              loc="upper center", bbox_to_anchor=(0.5, -0.18))
-    ax.set_title("Likert items by condition (diverging stacked bars)")
+    heights = [0.5 * len(by_scale[sc]) + 1.4 for sc in scales]
+    fig, axes = plt.subplots(len(scales), len(conds), figsize=(3.6 * len(conds) + 1.6, sum(heights) + 0.6),
+                             squeeze=False, sharex=True, gridspec_kw={"height_ratios": heights})
+    for r, (lo, hi) in enumerate(scales):
+        levels = list(range(lo, hi + 1))
+        mid = (lo + hi) / 2
+        colors = plt.get_cmap("RdBu")(np.linspace(0.08, 0.92, len(levels)))
+        if len(levels) % 2 == 1:
+            colors[len(levels) // 2] = (0.82, 0.82, 0.82, 1.0)  # neutral: grey, visible on white
+        its = by_scale[(lo, hi)]
+        ys = np.arange(len(its))[::-1]
+        for c_i, cond in enumerate(conds):
+            ax = axes[r, c_i]
+            shares = np.zeros((len(its), len(levels)))
+            counts = []
+            for k, item in enumerate(its):
+                v = lk[(lk["item_id"] == item) & (lk["condition"] == cond)]["value"].round().astype(int)
+                counts.append(len(v))
+                if len(v):
+                    shares[k] = [100.0 * float((v == lv).sum()) / len(v) for lv in levels]
+            # Levels below the midpoint stack leftwards from 0, those above rightwards; a middle
+            # level is split half on each side (the usual diverging layout).
+            left = -shares[:, [i for i, lv in enumerate(levels) if lv < mid]].sum(axis=1)
+            left -= shares[:, [i for i, lv in enumerate(levels) if lv == mid]].sum(axis=1) / 2
+            for i, lv in enumerate(levels):
+                ax.barh(ys, shares[:, i], left=left, color=colors[i], edgecolor="white", height=0.7, label=str(lv))
+                left = left + shares[:, i]
+            for y, n in zip(ys, counts, strict=True):
+                ax.text(102, y, f"n={n}" if n else "no answers", va="center", fontsize=7, color="0.35")
+            ax.axvline(0, color="k", lw=0.8)
+            ax.set_xlim(-100, 125)
+            ax.set_xticks([-100, -50, 0, 50, 100], ["100", "50", "0", "50", "100"])
+            ax.set_yticks(ys, its if c_i == 0 else [""] * len(its), fontsize=8)
+            if r == 0:
+                ax.set_title(cond, fontsize=10)
+            if r == len(scales) - 1:
+                ax.set_xlabel("% of answers (← below midpoint | above →)", fontsize=8)
+        anchors = _likert_anchors(lk[(lk["lo"] == lo) & (lk["hi"] == hi)], lo, hi)
+        handles, labels = axes[r, 0].get_legend_handles_labels()
+        axes[r, -1].legend(handles, labels, title=f"answer {lo}–{hi}" + (f" ({anchors})" if anchors else ""),
+                           fontsize=7, title_fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle("Likert items per condition (diverging stacked bars)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -364,6 +396,7 @@ def write_report(result: AnalysisResult, out_dir: str | Path) -> dict[str, Path]
             files[name] = out / name
     (out / "options.json").write_text(json.dumps(
         {"wilcoxon": asdict(result.options), "scipy": scipy.__version__, "numpy": np.__version__,
+         "statsmodels": _statsmodels_version(),
          "pandas": pd.__version__, "source": data.source}, indent=2))
     files["options.json"] = out / "options.json"
 
@@ -374,12 +407,24 @@ def write_report(result: AnalysisResult, out_dir: str | Path) -> dict[str, Path]
     if _paired_plot(result, ("mean", "intervention", "other"), "Per-participant means across conditions",
                     plots / "paired_means.png"):
         figs.append(("Means and intervention rate, paired per participant", "plots/paired_means.png"))
+    if _paired_plot(result, ("likert", "ranking"), "Questionnaire answers per participant across conditions",
+                    plots / "paired_questionnaire.png"):
+        figs.append(("Likert items and ranks, paired per participant", "plots/paired_questionnaire.png"))
     if _likert_plot(result, plots / "likert.png"):
         figs.append(("Likert items, diverging stacked bars", "plots/likert.png"))
     if _intervention_plot(result, plots / "interventions.png"):
         figs.append(("IDA intervention frequency over time and position", "plots/interventions.png"))
 
-    md = _markdown(result, figs)
+    sections = []
+    if result.episodes is not None:
+        files.update(_write_episode_tables(result.episodes, out))
+        learning = _learning_plot(result, plots / "learning.png")
+        if learning:
+            files["plots/learning.png"] = plots / "learning.png"
+        sections.append(_md_episode_checks(result.episodes, "plots/learning.png" if learning else None))
+    else:
+        sections.append(_md_no_episodes())
+    md = _markdown(result, figs, sections)
     (out / "report.md").write_text(md)
     files["report.md"] = out / "report.md"
     (out / "report.html").write_text(_html(md, out))
@@ -389,7 +434,13 @@ def write_report(result: AnalysisResult, out_dir: str | Path) -> dict[str, Path]
     return files
 
 
-def _markdown(result: AnalysisResult, figs: list[tuple[str, str]]) -> str:
+def _statsmodels_version() -> str:
+    import statsmodels
+
+    return statsmodels.__version__
+
+
+def _markdown(result: AnalysisResult, figs: list[tuple[str, str]], sections: list[str] = ()) -> str:
     data, opt = result.data, result.options
     lines = [
         "# Study report", "",
@@ -441,6 +492,7 @@ def _markdown(result: AnalysisResult, figs: list[tuple[str, str]]) -> str:
         lines += ["", _md_table(t, ["condition_a", "condition_b", "n", "n_nonzero", "median_a", "iqr_a",
                                     "median_b", "iqr_b", "statistic", "p_value", "p_holm", "rank_biserial",
                                     "r", "method"], {"p_value": _p, "p_holm": _p}), ""]
+    lines += [*sections]
     lines += ["## Descriptives", "",
               _md_table(result.descriptives, ["measure_label", "condition", "n", "median", "q1", "q3", "iqr",
                                               "mean", "se"]), ""]
@@ -451,8 +503,99 @@ def _markdown(result: AnalysisResult, figs: list[tuple[str, str]]) -> str:
     lines += ["## Files", "",
               "- `tests.csv`: one row per measure and pair of conditions (all columns above and more).",
               "- `descriptives.csv`, `friedman.csv`, `participants.csv` (per participant × condition), "
-              "`options.json` (test options and library versions).", ""]
+              "`options.json` (test options and library versions).",
+              *(["- `order_counts.csv`, `positions.csv`, `position_tests.csv`, `condition_position.csv`, "
+                 "`learning.csv`, `model.csv`: the order, learning and episode-model tables above."]
+                if result.episodes is not None else []), ""]
     return "\n".join(lines)
+
+
+# -- order, learning and the episode model (database input) ---------------------------------------
+def _write_episode_tables(checks: EpisodeChecks, out: Path) -> dict[str, Path]:
+    tables = {"order_counts.csv": checks.order_counts, "positions.csv": checks.positions.by_position,
+              "position_tests.csv": checks.positions.tests, "condition_position.csv": checks.positions.by_condition,
+              "learning.csv": checks.learning}
+    if checks.model is not None:
+        tables["model.csv"] = checks.model.table
+    for name, df in tables.items():
+        df.to_csv(out / name, index=False)
+    return {name: out / name for name in tables}
+
+
+def _learning_plot(result: AnalysisResult, path: Path) -> bool:
+    """Success over episode index within blocks, one panel per condition, with 95 % Wilson bands."""
+    lc = result.episodes.learning if result.episodes is not None else None
+    if lc is None or lc.empty:
+        return False
+    conds = list(dict.fromkeys(lc["condition"]))
+    fig, axes = plt.subplots(1, len(conds), figsize=(3.8 * len(conds), 3.4), squeeze=False, sharey=True)
+    for j, (ax, cond) in enumerate(zip(axes[0], conds, strict=True)):
+        g = lc[lc["condition"] == cond]
+        ax.fill_between(g["index_in_block"], g["ci_low"], g["ci_high"], color=f"C{j}", alpha=0.18, lw=0)
+        ax.plot(g["index_in_block"], g["rate"], "-o", color=f"C{j}", ms=4)
+        for x, y, n in zip(g["index_in_block"], g["rate"], g["episodes"], strict=True):
+            ax.annotate(f"{n}", (x, y), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=7,
+                        color="0.4")
+        ax.set_title(f"{cond} ({int(g['episodes'].sum())} episodes)", fontsize=10)
+        ax.set_xlabel("episode in block")
+        ax.set_xticks(g["index_in_block"])
+        ax.set_ylim(-0.02, 1.05)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0, 0].set_ylabel("success rate (95 % Wilson band)")
+    fig.suptitle("Learning within blocks: success by episode index (labels: episodes)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def _md_episode_checks(checks: EpisodeChecks, learning_plot: str | None) -> str:
+    pos = checks.positions
+    lines = ["## Order and learning effects", "",
+             "Completers per condition order (`order_counts.csv`):", "",
+             _md_table(checks.order_counts, ["order", "completers"]), "",
+             *[f"- {n}" for n in checks.design_notes],
+             *(["- Every order of the design has the same number of completers."]
+               if not checks.design_notes else []), "",
+             "### Outcome by block position", "",
+             "Per-participant values at each block position (1 = first test block), pooled over conditions "
+             "(`positions.csv`); with complete counterbalancing each condition is equally often in each position.", "",
+             _md_table(pos.by_position, ["outcome", "position", "n", "median", "iqr", "mean", "se"]), "",
+             "Test across positions (participants with every position; Friedman with three or more positions, "
+             "the paired Wilcoxon with two), `position_tests.csv`:", "",
+             _md_table(pos.tests, ["outcome", "test", "n", "positions", "statistic", "df", "p_value", "note"],
+                       {"p_value": _p}), "",
+             *[f"- {n}" for n in pos.notes], "",
+             "### Condition × position", "",
+             "Mean (± s.e.) of the per-participant values in each condition at each position "
+             "(`condition_position.csv`):", "",
+             _md_table(pos.by_condition, ["outcome", "condition", "position", "participants", "episodes", "mean", "se"]),
+             "", "### Learning within blocks", "",
+             "Success by the episode's index in its block, per condition, pooled over participants "
+             "(`learning.csv`).", ""]
+    if learning_plot:
+        lines += [f"![Success by episode index within blocks]({learning_plot})", ""]
+    lines += ["## Episode-level model", ""]
+    m = checks.model
+    if m is None:
+        lines += [f"Not estimated: {checks.model_error}.", ""]
+        return "\n".join(lines)
+    lines += [f"{m.description} Model: `{m.formula}`; estimated working correlation {_num(m.working_correlation)}. "
+              "Estimates are log-odds; odds ratios with 95 % intervals (`model.csv`). Unlike the Wilcoxon tests on "
+              "per-participant rates, it weighs every episode, adjusts the condition effects for block position, "
+              "and its p-values are large-sample (z) approximations that need many participants.", "",
+              _md_table(m.table, ["term", "estimate", "se", "z", "p_value", "odds_ratio", "or_low", "or_high"],
+                        {"p_value": _p}), ""]
+    lines += [f"- Warning: {w}." for w in m.warnings]
+    if m.n_clusters < 20:
+        lines += [f"- Only {m.n_clusters} clusters: robust standard errors of GEE are biased downwards with few "
+                  "clusters; read the p-values as indicative and prefer the Wilcoxon tests."]
+    return "\n".join(lines + [""])
+
+
+def _md_no_episodes() -> str:
+    return ("## Order and learning effects\n\nNot available: the input has no episode-level data (tidy CSV input). "
+            "Analyse the study database to get order and learning effects and the episode-level model.\n")
 
 
 def _html(md: str, out: Path) -> str:
