@@ -27,7 +27,8 @@ N_BOTS = 4
 
 def _tiny_protocol(tmp_path: Path) -> Path:
     doc = yaml.safe_load(DEMO.read_text())
-    doc.update(steps_per_second=240, step_limit=150, countdown_s=0.0, episodes_per_block=2)
+    # 400 steps give the noisy bots time to land now and then, so the episode model has both outcomes.
+    doc.update(steps_per_second=240, step_limit=400, countdown_s=0.0, episodes_per_block=2)
     doc["practice"] = {"episodes": 1}
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
@@ -87,5 +88,21 @@ def test_bot_study_is_analysed_end_to_end(tmp_path):
     if failed:
         assert f"{len(failed)} participant(s) who did not complete the study left out" in md
     assert "pilot_only vs ida, success rate: median" in md
-    for plot in ("paired_rates", "paired_means", "likert", "interventions"):
+    for plot in ("paired_rates", "paired_means", "paired_questionnaire", "likert", "interventions", "learning"):
         assert (out / "plots" / f"{plot}.png").stat().st_size > 10_000
+    # Order and learning effects and the episode-level model, from the bots' real episodes.
+    assert "### Outcome by block position" in md and "| success rate | 1 | " in md and "| success rate | 3 | " in md
+    positions = pd.read_csv(out / "positions.csv")
+    assert set(positions["position"]) == {1, 2, 3} and set(positions["n"]) == {n_done}
+    assert "![Success by episode index within blocks](plots/learning.png)" in md
+    learning = pd.read_csv(out / "learning.csv")
+    assert list(learning["condition"].unique()) == conds and set(learning["episodes"]) == {n_done}
+    order_counts = pd.read_csv(out / "order_counts.csv")
+    assert len(order_counts) == 6 and order_counts["completers"].sum() == n_done  # the demo's Williams orders
+    if n_done % 6:
+        assert "Not fully counterbalanced" in md
+    assert "## Episode-level model" in md and "statsmodels" in md
+    model = pd.read_csv(out / "model.csv")
+    assert {"condition copilot (vs pilot_only)", "condition ida (vs pilot_only)", "position 2 (vs 1)"} <= set(
+        model["term"])
+    assert "| condition ida (vs pilot_only) |" in md
