@@ -178,3 +178,34 @@ def test_simulated_participants_fly_the_real_physics(tmp_path, capsys):
     assert plan["condition orders"].startswith("6 (the protocol's order table)")
     assert main(args) == 0
     assert "reused 24 episodes" in capsys.readouterr().out
+
+
+def test_small_n_with_three_conditions_cannot_reach_significance(tmp_path):
+    """At n = 6 the exact two-sided p is at least 2/64; Holm over 3 pairs makes that 0.094 > 0.05, so
+    even an enormous effect has power 0, and the plan says why."""
+    rng = np.random.default_rng(5)
+    level = rng.normal(0, 1, 2000)  # a large pool: few repeated participants, so few tied differences
+    csv = _tidy(tmp_path / "huge.csv", {c: level + s + rng.normal(0, 0.1, 2000) for c, s in (("a", 0), ("b", 5),
+                                                                                              ("c", 10))})
+    plan = plan_power(measures_from_csv(csv), [6, 7], simulations=100, seed=0)
+    assert (plan.power.loc[plan.power["n"] == 6, "power"] == 0).all()
+    assert (plan.power.loc[plan.power["n"] == 7, "power"] >= 0.95).all()  # 3 × 2/128 = 0.047
+    assert any(n.startswith("n = 6 with 3 conditions") and "0.09375 > α = 0.05" in n for n in plan.notes)
+    assert not any(n.startswith("n = 7") for n in plan.notes)
+
+
+def test_plan_from_a_study_database(tmp_path):
+    from analysis_support import build_study_db
+
+    db = tmp_path / "pilot.db"
+    build_study_db(db, n_completed=5, episodes=3)
+    out = tmp_path / "plan"
+    assert main(["plan", "--db", f"sqlite:///{db}", "--n", "6", "12", "--simulations", "50", "--measure",
+                 "success_rate", "--measure", "likert:easy", "--out", str(out)]) == 0
+    power = pd.read_csv(out / "power.csv")
+    assert set(power["measure"]) == {"success_rate", "likert:easy"} and len(power) == 2 * 3 * 2
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["pool"] == "success_rate 5, likert:easy 5 participants"
+    # The test database's snapshot is not a full protocol: the Williams design of 3 conditions is assumed.
+    assert plan["condition orders"].startswith("6 (a Williams design for 3 conditions")
+    assert "exceeds the pool (5 participants)" in (out / "plan.md").read_text()

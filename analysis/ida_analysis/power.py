@@ -182,8 +182,32 @@ def plan_power(
                 rows.append(dict(measure=mid, condition_a=a, condition_b=b, n=n, power=k / simulations,
                                  ci_low=ci_low, ci_high=ci_high, simulations=simulations))
     power = pd.DataFrame(rows, columns=POWER_COLUMNS)
+    notes += _floor_notes(ns, {len(p.columns) for p in pools.values()}, opt, alpha)
+    biggest = max(len(p) for p in pools.values())
+    if max(ns) > biggest:
+        notes.append(f"The largest n ({max(ns)}) exceeds the pool ({biggest} participants): each simulated study "
+                     "then repeats pool participants, so the pool's spread of people bounds what the plan can show; "
+                     "a larger pool gives a truer picture at large n.")
     return PowerPlan(power, recommend(power, target, orders), orders, target, alpha, opt,
                      {m: len(p) for m, p in pools.items()}, notes)
+
+
+def _floor_notes(ns: Sequence[int], ks: set[int], opt: WilcoxonOptions, alpha: float) -> list[str]:
+    """Where no data can give a significant result: the smallest p the test can give at n (all n
+    differences of one sign and distinct), times the Holm factor of the family, above α."""
+    notes = []
+    for k in sorted(ks):
+        m = k * (k - 1) // 2
+        for n in ns:
+            d = np.arange(1, n + 1, dtype=float)
+            p_min = pairwise_wilcoxon(np.column_stack([d, np.zeros(n)]), opt)[0][2].p_value
+            if m * p_min > alpha:
+                holm_part = (f", and Holm across {m} pairs makes it at least {min(1.0, m * p_min):.4g}" if m > 1
+                             else "")
+                notes.append(f"n = {n} with {k} conditions: the smallest p the test can give is {p_min:.4g} (all "
+                             f"{n} differences of one sign){holm_part} > α = {alpha:g}: no comparison can be "
+                             "significant, whatever the effect.")
+    return notes
 
 
 def recommend(power: pd.DataFrame, target: float, orders: int) -> pd.DataFrame:
@@ -246,6 +270,7 @@ def power_plot(plan: PowerPlan, path) -> None:
         for m in range(plan.orders, n_max + 1, plan.orders):
             ax.axvline(m, color="0.85", lw=0.8, zorder=0)
         ax.set_ylim(-0.02, 1.02)
+        ax.set_xticks(sorted(set(plan.power["n"])))
         ax.set_xlabel("participants (n)")
         ax.set_ylabel(f"power (Holm p ≤ {plan.alpha:g})")
         ax.set_title(mid, fontsize=10)
