@@ -5,6 +5,7 @@
     write_report(analyze(data, WilcoxonOptions()), "report/")
 """
 
+from ida_analysis.episodes import EpisodeChecks, episode_checks, episode_model
 from ida_analysis.measures import (
     Measure,
     StudyData,
@@ -13,6 +14,7 @@ from ida_analysis.measures import (
     measures_from_db,
     measures_from_tables,
 )
+from ida_analysis.power import PowerPlan, Shift, plan_power
 from ida_analysis.report import AnalysisResult, analyze, sentence, write_report
 from ida_analysis.stats import (
     AnalysisError,
@@ -22,18 +24,24 @@ from ida_analysis.stats import (
     friedman,
     holm,
     median_iqr,
+    pairwise_wilcoxon,
     wilcoxon_paired,
 )
 
 __all__ = [
     "AnalysisError",
     "AnalysisResult",
+    "EpisodeChecks",
     "FriedmanResult",
     "Measure",
+    "PowerPlan",
+    "Shift",
     "StudyData",
     "WilcoxonOptions",
     "WilcoxonResult",
     "analyze",
+    "episode_checks",
+    "episode_model",
     "friedman",
     "holm",
     "load_tables",
@@ -41,6 +49,8 @@ __all__ = [
     "measures_from_db",
     "measures_from_tables",
     "median_iqr",
+    "pairwise_wilcoxon",
+    "plan_power",
     "sentence",
     "wilcoxon_paired",
     "write_report",
