@@ -209,3 +209,23 @@ def test_plan_from_a_study_database(tmp_path):
     # The test database's snapshot is not a full protocol: the Williams design of 3 conditions is assumed.
     assert plan["condition orders"].startswith("6 (a Williams design for 3 conditions")
     assert "exceeds the pool (5 participants)" in (out / "plan.md").read_text()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--pilot", "nobody"], "--pilot 'nobody': not a registered pilot; pilots: expert, noisy"),
+    (["--protocol-file", "missing.yaml"], "--protocol-file missing.yaml: no such file"),
+    (["--skill", "p_on=0.3:0.1"], "--skill p_on=0.3:0.1: the low bound is above the high bound"),
+    (["--protocol", "x"], "--protocol applies to --db only"),
+])
+def test_bad_simulation_input_is_a_clear_error(tmp_path, capsys, args, message):
+    assert main(["plan", "--simulate", "--simulations", "5", "--out", str(tmp_path / "o"), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_unknown_pilot_parameter_is_a_clear_error(tmp_path, capsys):
+    assert main(["plan", "--simulate", "--skill", "courage=0:1", "--pool", "2", "--episodes", "1",
+                 "--step-limit", "10", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--pilot noisy with skill {'courage'" in err and "courage" in err and "Traceback" not in err

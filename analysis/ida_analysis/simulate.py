@@ -80,10 +80,10 @@ def spec_from_protocol(path: str | Path, pilot: str, skill: dict[str, tuple[floa
 
     if pilot not in pilots.PILOTS:
         raise AnalysisError(f"--pilot {pilot!r}: not a registered pilot; pilots: {', '.join(pilots.PILOTS)}")
+    if not Path(path).is_file():
+        raise AnalysisError(f"--protocol-file {path}: no such file")
     try:
         protocol, _, _ = load_protocol(path)
-    except FileNotFoundError:
-        raise AnalysisError(f"--protocol-file {path}: no such file") from None
     except ProtocolError as exc:
         raise AnalysisError(str(exc)) from None
     if participants < 2:
