@@ -42,7 +42,7 @@ def main() -> int:
         t2 = time.perf_counter()
         result = analyze(data)
         t3 = time.perf_counter()
-        write_report(result, Path(tmp) / "report")
+        files = write_report(result, Path(tmp) / "report")
         t4 = time.perf_counter()
         rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         n_steps = len(data.steps) if data.steps is not None else 0
@@ -53,8 +53,11 @@ def main() -> int:
         print("| stage | seconds |")
         print("| --- | --- |")
         print(f"| load measures (measures_from_db) | {t2 - t1:.2f} |")
-        print(f"| tests (analyze: {len(result.tests)} pairwise, {len(result.friedman)} Friedman) | {t3 - t2:.2f} |")
-        print(f"| write report (CSV, Markdown, HTML, 4 plots) | {t4 - t3:.2f} |")
+        extra = ", position tests, episode GEE" if result.episodes is not None else ""
+        print(f"| tests (analyze: {len(result.tests)} pairwise, {len(result.friedman)} Friedman{extra}) "
+              f"| {t3 - t2:.2f} |")
+        n_plots = sum(name.endswith(".png") for name in files)
+        print(f"| write report (CSV, Markdown, HTML, {n_plots} plots) | {t4 - t3:.2f} |")
         print(f"| total | {t4 - t1:.2f} |")
         print(f"peak RSS: {rss1 / 1024:.0f} MB (before loading: {rss0 / 1024:.0f} MB)")
     return 0

@@ -316,7 +316,7 @@ def _likert_plot(result: AnalysisResult, path: Path) -> bool:
                            fontsize=7, title_fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
     fig.suptitle("Likert items per condition (diverging stacked bars)")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legend sits outside the last panel
     plt.close(fig)
     return True
 
