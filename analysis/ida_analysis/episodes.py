@@ -170,24 +170,29 @@ def episode_model(episodes: pd.DataFrame, conditions: list[str]) -> ModelResult:
         caught = sorted({str(x.message).splitlines()[0] for x in w if not issubclass(x.category, DeprecationWarning)})
     params, se = fit.params, fit.bse
     ci = fit.conf_int()
-    table = pd.DataFrame({
-        "term": [_term_name(t, conds[0]) for t in params.index],
-        "estimate": params.to_numpy(), "se": se.to_numpy(), "z": fit.tvalues.to_numpy(),
-        "p_value": fit.pvalues.to_numpy(), "odds_ratio": np.exp(params.to_numpy()),
-        "or_low": np.exp(ci[0].to_numpy()), "or_high": np.exp(ci[1].to_numpy()),
-    })
+    with np.errstate(over="ignore"):  # separated data: odds ratios overflow to inf (and are flagged below)
+        table = _model_table(params, se, fit, ci, conds[0])
     rates = df.groupby("condition", observed=True)["success"].mean()
     extreme = [c for c, r in rates.items() if r in (0.0, 1.0)]
     if extreme:
         caught.append(f"condition(s) {', '.join(map(str, extreme))} with all or no successes: their odds ratios are "
                       "at the edge of the data (separation) and not to be trusted")
-    if not np.all(np.isfinite(table[["estimate", "se"]].to_numpy())):
-        caught.append("some estimates or standard errors are not finite")
+    if not np.all(np.isfinite(table[["estimate", "se", "odds_ratio", "or_low", "or_high"]].to_numpy())):
+        caught.append("some estimates, standard errors or odds ratios are not finite")
     corr = float(np.asarray(fit.cov_struct.dep_params).ravel()[0]) if np.size(fit.cov_struct.dep_params) else np.nan
     desc = (f"Generalized estimating equations (statsmodels {statsmodels.__version__} `smf.gee`): binomial family, "
             "logit link, participants as clusters with an exchangeable working correlation, robust (sandwich) "
             f"standard errors; {len(df)} episodes of {n_clusters} participants.")
     return ModelResult(table, formula, desc, len(df), n_clusters, corr, caught)
+
+
+def _model_table(params: pd.Series, se: pd.Series, fit, ci: pd.DataFrame, ref: str) -> pd.DataFrame:
+    return pd.DataFrame({
+        "term": [_term_name(t, ref) for t in params.index],
+        "estimate": params.to_numpy(), "se": se.to_numpy(), "z": fit.tvalues.to_numpy(),
+        "p_value": fit.pvalues.to_numpy(), "odds_ratio": np.exp(params.to_numpy()),
+        "or_low": np.exp(ci[0].to_numpy()), "or_high": np.exp(ci[1].to_numpy()),
+    })
 
 
 def _term_name(term: str, ref: str) -> str:
