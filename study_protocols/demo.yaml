@@ -22,39 +22,40 @@ conditions:
     mode: ida
     gamma: 0.2
 
-practice:
-  episodes: 1
 blocks_per_condition: 1
 episodes_per_block: 2
 counterbalancing: williams
 participant_id_param: PROLIFIC_PID
-completion:
-  code: DEMO-DONE
-  message: That is the whole demo. Thank you!
 
-texts:
-  consent: |
-    ## Demo consent page
+flow:
+  - kind: consent
+    text: |
+      ## Demo consent page
 
-    This is a **demo** of IDA Study. In a real study this page explains the study, what is
-    recorded and the participant's rights. Press **I agree** to continue.
-  instructions: |
-    ## How to fly
+      This is a **demo** of IDA Study. In a real study this page explains the study, what is
+      recorded and the participant's rights. Press **I agree** to continue.
+  - kind: text
+    id: instructions
+    title: How to fly
+    text: |
+      Land the spacecraft on the pad between the flags. **Up arrow / W**: main engine.
+      **Left / right arrows / A / D**: side engines. A gamepad works too.
 
-    Land the spacecraft on the pad between the flags. **Up arrow / W**: main engine.
-    **Left / right arrows / A / D**: side engines. A gamepad works too.
-
-    You fly one practice episode alone, then three short rounds with assistants A, B and C.
-
-questionnaires:
-  block:
-    title: About this round
-    items:
-      - id: ease
-        text: Landing the spacecraft was easy.
-      - id: control
-        text: I felt in control of the spacecraft.
-  final:
+      You fly one practice episode alone, then three short rounds with assistants A, B and C.
+  - kind: input_check
+  - kind: practice
+    episodes: 1
+  - kind: blocks
+    after_each_block:
+      id: block
+      title: About this round
+      items:
+        - id: ease
+          text: Landing the spacecraft was easy.
+        - id: control
+          text: I felt in control of the spacecraft.
+  - kind: questionnaire
+    id: final
     title: Comparing the assistants
     items:
       - id: ranking
@@ -63,3 +64,6 @@ questionnaires:
       - id: comments
         kind: text
         text: Any comments? (optional)
+  - kind: completion
+    code: DEMO-DONE
+    message: That is the whole demo. Thank you!

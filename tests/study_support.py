@@ -21,6 +21,8 @@ from sqlalchemy import select
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "study_protocols" / "demo.yaml"
 PAPER = ROOT / "study_protocols" / "paper_study.yaml"
+SHOWCASE = ROOT / "study_protocols" / "showcase.yaml"
+LEGACY = ROOT / "tests" / "protocols" / "legacy_demo.yaml"  # the demo without flow: (derived)
 ADMIN = "test-admin-token"
 AUTH = {"Authorization": f"Bearer {ADMIN}"}
 
@@ -32,6 +34,32 @@ def write_protocol(tmp_path: Path, base: Path = DEMO, name: str = "study.yaml", 
     path = tmp_path / name
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def edit_protocol(tmp_path: Path, base: Path, edit, name: str = "edited.yaml") -> Path:
+    """A copy of ``base`` changed by ``edit(data)`` (the parsed YAML, changed in place)."""
+    data = yaml.safe_load(base.read_text())
+    edit(data)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def page_of(data: dict, page_id: str) -> dict:
+    """The flow page with this id in parsed protocol YAML."""
+    return next(p for p in data["flow"] if p.get("id", p["kind"]) == page_id)
+
+
+def no_waits(data: dict) -> None:
+    """Drop min_seconds and timeouts (tests that walk a protocol do not wait for the clock)."""
+    for page in data["flow"]:
+        page.pop("min_seconds", None)
+        page.pop("timeout_seconds", None)
+
+
+def fast_paper(tmp_path: Path) -> Path:
+    """paper_study.yaml without its 10 s reading time (the same pages otherwise)."""
+    return edit_protocol(tmp_path, PAPER, no_waits, "paper.yaml")
 
 
 def make_app(tmp_path: Path, protocol: Path = DEMO, **settings) -> tuple[FastAPI, StudyContext]:
@@ -84,38 +112,64 @@ def play_block(study: StudyContext, token: str, outcomes: list[str] | None = Non
         journey.finish_block(session, p)
 
 
-def answers_for(view: dict, value: int = 5) -> dict:
-    """A complete answer payload for the questionnaire in ``view``."""
+def answer_for(item: dict, value: int = 5) -> dict | None:
+    """A valid answer to one item of a questionnaire view (attention checks aside)."""
+    kind = item["kind"]
+    if kind == "likert":
+        return {"item_id": item["id"], "value": min(max(value, item["scale_min"]), item["scale_max"])}
+    if kind == "slider":
+        return {"item_id": item["id"], "value": 50}
+    if kind == "number":
+        return {"item_id": item["id"], "value": item["min"] if item["min"] is not None else 1}
+    if kind == "choice":
+        if item["multiple"]:
+            return {"item_id": item["id"], "choices": item["options"][:1]}
+        return {"item_id": item["id"], "choice": item["options"][0]}
+    if kind == "ranking":
+        return {"item_id": item["id"], "ranking": list(reversed(item["options"]))}
+    return {"item_id": item["id"], "text": "fine"}
+
+
+def answers_for(view: dict, value: int = 5, **overrides) -> dict:
+    """A complete answer payload for the questionnaire page in ``view`` (``overrides``: item id -> answer)."""
     q = view["questionnaire"]
     answers = []
     for item in q["items"]:
-        if item["kind"] == "likert":
-            answers.append({"item_id": item["id"], "value": value})
-        elif item["kind"] == "ranking":
-            answers.append({"item_id": item["id"], "ranking": list(reversed(item["options"]))})
-        else:
-            answers.append({"item_id": item["id"], "text": "fine"})
-    return {"questionnaire": q["which"], "block_index": q["block_index"], "answers": answers}
+        a = overrides.get(item["id"]) or answer_for(item, value)
+        answers.append({"item_id": item["id"], **{k: v for k, v in a.items() if k != "item_id"}})
+    return {"page": view["page"]["index"], "answers": answers}
 
 
-def walk(client: TestClient, study: StudyContext, token: str, until: str | None = None) -> dict:
-    """Walk the journey through the API (and the stand-in game) until state ``until`` (or the end)."""
+INPUT_DETAIL = {"device": "keyboard", "passed": ["left", "right", "main"]}
+
+
+def step(client: TestClient, study: StudyContext, token: str, view: dict):
+    """Do what the current page asks (the stand-in game plays a block); returns the response or None."""
+    state = view["state"]
+    page = view.get("page", {}).get("index")
+    if state == "consent":
+        return client.post(f"/api/p/{token}/consent", json={"agree": True})
+    if state == "text":
+        return client.post(f"/api/p/{token}/advance", json={"page": page})
+    if state == "input_check":
+        return client.post(f"/api/p/{token}/advance", json={"page": page, "detail": INPUT_DETAIL})
+    if state in ("practice", "block"):
+        play_block(study, token)
+        return None
+    return client.post(f"/api/p/{token}/answers", json=answers_for(view))
+
+
+def walk(client: TestClient, study: StudyContext, token: str, until: str | None = None,
+         until_page: str | None = None) -> dict:
+    """Walk the journey through the API (and the stand-in game) until state ``until`` or the page
+    with id ``until_page`` (or the end)."""
     view = client.get(f"/api/p/{token}/state").json()
-    while view["state"] != until and view["state"] not in journey.TERMINAL:
-        state = view["state"]
-        if state == "consent":
-            r = client.post(f"/api/p/{token}/consent", json={"agree": True})
-        elif state == "instructions":
-            r = client.post(f"/api/p/{token}/advance", json={"from": "instructions"})
-        elif state == "input_check":
-            r = client.post(f"/api/p/{token}/advance",
-                            json={"from": "input_check", "detail": {"device": "keyboard", "passed": ["left", "right", "main"]}})
-        elif state in ("practice", "block"):
-            play_block(study, token)
+    while (view["state"] != until and view["state"] not in journey.TERMINAL
+           and (until_page is None or view["page"]["id"] != until_page)):
+        r = step(client, study, token, view)
+        if r is None:
             view = client.get(f"/api/p/{token}/state").json()
             continue
-        else:
-            r = client.post(f"/api/p/{token}/answers", json=answers_for(view))
         assert r.status_code == 200, r.text
         view = r.json()["view"]
     return view

@@ -14,17 +14,19 @@ from ida_study.study import journey
 from sqlalchemy import func, select
 from study_support import (
     DEMO,
+    INPUT_DETAIL,
+    LEGACY,
     PAPER,
     answers_for,
     client_for,
+    edit_protocol,
     enrol,
+    fast_paper,
     make_app,
-    play_block,
+    page_of,
+    step,
     walk,
-    write_protocol,
 )
-
-INPUT_OK = {"from": "input_check", "detail": {"device": "keyboard", "passed": ["left", "right", "main"]}}
 
 
 def participant(study, token: str) -> Participant:
@@ -48,12 +50,15 @@ def test_full_journey_records_every_transition(tmp_path: Path) -> None:
     assert view["state"] == "completed" and view["completion"]["code"] == "DEMO-DONE"
     rows = transitions(study, token)
     assert [r.to_state for r in rows] == [
-        "consent", "instructions", "input_check", "practice",
+        "consent", "text", "input_check", "practice",
         "block", "questionnaire", "block", "questionnaire", "block", "questionnaire",
-        "final_questionnaire", "completed",
+        "questionnaire", "completed",
     ]
     assert [r.from_state for r in rows[1:]] == [r.to_state for r in rows[:-1]]
-    assert [r.block_index for r in rows if r.to_state in ("block", "questionnaire")] == [0, 0, 1, 1, 2, 2]
+    assert [r.page_index for r in rows] == list(range(12))
+    assert [r.page_id for r in rows] == ["consent", "instructions", "input_check", "practice", "blocks[0]", "block[0]",
+                                        "blocks[1]", "block[1]", "blocks[2]", "block[2]", "final", "completion"]
+    assert [r.block_index for r in rows if r.to_state in ("block", "questionnaire")] == [0, 0, 1, 1, 2, 2, None]
     times = [r.at for r in rows]
     assert times == sorted(times)
     assert rows[4].detail["condition_id"] == participant(study, token).condition_order[0]
@@ -76,28 +81,18 @@ def test_reload_at_every_state_lands_on_the_same_state(tmp_path: Path) -> None:
         assert enrol(client_for(app), study, "P-reload") == token
         assert client.get(f"/p/{token}").status_code == 200
         assert len(transitions(study, token)) == n_before  # reading never moves the journey
-        seen.append((view["state"], view["block_index"]))
+        seen.append((view["state"], view["block_index"], view["progress"]["text"]))
         if view["state"] == "completed":
             break
         _step(client, study, token, view)
-    assert seen[0] == ("consent", None) and seen[-1] == ("completed", None)
-    assert ("questionnaire", 2) in seen and ("final_questionnaire", None) in seen
+    assert seen[0] == ("consent", None, "Page 1 of 12") and seen[-1] == ("completed", None, "Page 12 of 12")
+    assert ("questionnaire", 2, "Page 10 of 12") in seen and ("questionnaire", None, "Page 11 of 12") in seen
+    assert [text for _s, _b, text in seen] == [f"Page {i} of 12" for i in range(1, 13)]
 
 
 def _step(client, study, token: str, view: dict) -> None:
-    state = view["state"]
-    if state == "consent":
-        r = client.post(f"/api/p/{token}/consent", json={"agree": True})
-    elif state == "instructions":
-        r = client.post(f"/api/p/{token}/advance", json={"from": "instructions"})
-    elif state == "input_check":
-        r = client.post(f"/api/p/{token}/advance", json=INPUT_OK)
-    elif state in ("practice", "block"):
-        play_block(study, token)
-        return
-    else:
-        r = client.post(f"/api/p/{token}/answers", json=answers_for(view))
-    assert r.status_code == 200, r.text
+    r = step(client, study, token, view)
+    assert r is None or r.status_code == 200, r.text
 
 
 def test_out_of_date_requests_change_nothing(tmp_path: Path) -> None:
@@ -106,18 +101,21 @@ def test_out_of_date_requests_change_nothing(tmp_path: Path) -> None:
     token = enrol(client, study, "P2")
     walk(client, study, token, until="input_check")
     n = len(transitions(study, token))
-    r = client.post(f"/api/p/{token}/advance", json={"from": "instructions"})  # a double click
-    assert r.status_code == 409 and r.json()["state"] == "input_check" and r.json()["view"]["state"] == "input_check"
+    r = client.post(f"/api/p/{token}/advance", json={"page": 1})  # a double click on the instructions
+    assert r.status_code == 409 and r.json()["kind"] == "out_of_date"
+    assert r.json()["state"] == "input_check" and r.json()["view"]["state"] == "input_check"
     r = client.post(f"/api/p/{token}/consent", json={"agree": True})
-    assert r.status_code == 409
-    r = client.post(f"/api/p/{token}/advance", json={"from": "input_check", "detail": {"device": "keyboard", "passed": ["left"]}})
-    assert r.status_code == 422 and "right, main" in r.json()["error"]
-    r = client.post(f"/api/p/{token}/advance", json={"from": "input_check", "detail": {"device": "keyboard", "passed": "leftrightmain"}})
+    assert r.status_code == 409 and r.json()["kind"] == "not_now"
+    r = client.post(f"/api/p/{token}/advance", json={"page": 2, "detail": {"device": "keyboard", "passed": ["left"]}})
+    assert r.status_code == 422 and "right, main" in r.json()["error"] and r.json()["kind"] == "invalid"
+    r = client.post(f"/api/p/{token}/advance", json={"page": 2, "detail": {"device": "keyboard", "passed": "leftrightmain"}})
     assert r.status_code == 422 and "'passed' must be a list" in r.json()["error"]
+    r = client.post(f"/api/p/{token}/advance", json={"from": "input_check"})  # the old body: a clear 422
+    assert r.status_code == 422 and "page: Field required" in r.json()["error"]
     assert len(transitions(study, token)) == n
     walk(client, study, token, until="practice")
-    r = client.post(f"/api/p/{token}/advance", json={"from": "practice"})
-    assert r.status_code == 409 and "last episode" in r.json()["error"]
+    r = client.post(f"/api/p/{token}/advance", json={"page": 3})
+    assert r.status_code == 409 and "episodes have been played" in r.json()["error"]
     walk(client, study, token, until="questionnaire")
     view = client.get(f"/api/p/{token}/state").json()
     payload = answers_for(view)
@@ -145,7 +143,8 @@ def test_declining_consent_keeps_only_the_refusal(tmp_path: Path) -> None:
     assert (p.status, p.external_id, p.user_agent) == ("declined", None, None)
     assert [(t.from_state, t.to_state, t.detail) for t in transitions(study, token)] == [
         (None, "consent", None), ("consent", "declined", {"consent": False})]
-    assert client.post(f"/api/p/{token}/advance", json={"from": "declined"}).status_code == 409
+    r = client.post(f"/api/p/{token}/advance", json={"page": 0})
+    assert r.status_code == 409 and r.json()["kind"] == "ended"
     with study.sessions() as session:
         assert journey.current_block(session, session.get(Participant, p.id)) is None
 
@@ -156,7 +155,7 @@ def test_required_answers_are_enforced_by_the_server(tmp_path: Path) -> None:
     token = enrol(client, study, "P3")
     view = walk(client, study, token, until="questionnaire")
     url = f"/api/p/{token}/answers"
-    base = {"questionnaire": "block", "block_index": 0}
+    base = {"page": view["page"]["index"]}
     r = client.post(url, json={**base, "answers": [{"item_id": "ease", "value": 3}]})
     assert r.status_code == 422
     assert r.json()["missing"] == ["control"] and "please answer: control" in r.json()["error"]
@@ -167,7 +166,7 @@ def test_required_answers_are_enforced_by_the_server(tmp_path: Path) -> None:
     r = client.post(url, json={**base, "answers": [{"item_id": "ease", "value": 1}, {"item_id": "control", "value": 7},
                                                    {"item_id": "bogus", "value": 1}]})
     assert r.status_code == 422 and "bogus: not an item" in r.json()["error"]
-    r = client.post(url, json={"questionnaire": "block", "block_index": 1, "answers": []})
+    r = client.post(url, json={"page": view["page"]["index"] + 2, "answers": []})
     assert r.status_code == 409  # answers for a block not yet played
     r = client.post(url, json={**base, "answers": "all good"})
     assert r.status_code == 422 and "answers" in r.json()["error"]
@@ -182,70 +181,94 @@ def test_required_answers_are_enforced_by_the_server(tmp_path: Path) -> None:
 
 
 def test_answers_store_wording_scale_anchors_position_and_condition(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     token = enrol(client, study, "P4")
-    view = walk(client, study, token, until="questionnaire")
+    view = walk(client, study, token, until_page="block[0]")
     q = view["questionnaire"]
     shown = [item["id"] for item in q["items"]]
-    assert sorted(shown) == ["autonomy", "control", "ease", "helpfulness", "preference"]
-    assert [item["position"] for item in q["items"]] == list(range(5))
-    assert client.get(f"/api/p/{token}/state").json()["questionnaire"] == q  # the same order on reload
-    for item in q["items"]:
+    likert = ["ease", "control", "autonomy", "helpfulness", "preference"]
+    tlx = ["tlx_mental", "tlx_physical", "tlx_temporal", "tlx_performance", "tlx_effort", "tlx_frustration"]
+    assert shown == likert + tlx
+    assert [item["position"] for item in q["items"]] == list(range(11))
+    assert client.get(f"/api/p/{token}/state").json()["questionnaire"] == q  # the same on reload
+    for item in q["items"][:5]:
         assert item["anchors"] == {"1": "Strongly disagree", "4": "Neither agree nor disagree", "7": "Strongly agree"}
-    values = {item_id: i + 1 for i, item_id in enumerate(shown)}
-    payload = {"questionnaire": "block", "block_index": 0,
-               "answers": [{"item_id": k, "value": v} for k, v in values.items()]}
+    for item in q["items"][5:]:
+        assert (item["kind"], item["min"], item["max"], item["step"]) == ("slider", 0, 100, 5)
+    values = {item_id: i + 1 for i, item_id in enumerate(likert)} | {t: 5.0 * (i + 1) for i, t in enumerate(tlx)}
+    payload = {"page": view["page"]["index"], "answers": [{"item_id": k, "value": v} for k, v in values.items()]}
+    bad = {**payload, "answers": payload["answers"][:5] + [{"item_id": "tlx_mental", "value": 52}]}
+    r = client.post(f"/api/p/{token}/answers", json=bad)
+    assert r.status_code == 422 and "tlx_mental: value must be from 0 to 100 in steps of 5, got 52" in r.json()["error"]
     assert client.post(f"/api/p/{token}/answers", json=payload).status_code == 200
     p = participant(study, token)
     with study.sessions() as session:
-        rows = list(session.scalars(select(Answer).order_by(Answer.id)))
+        rows = list(session.scalars(select(Answer).where(Answer.questionnaire == "block").order_by(Answer.id)))
     wording = {item["id"]: item["text"] for item in q["items"]}
+    assert [a.item_id for a in rows] == shown
     for a in rows:
-        assert a.questionnaire == "block" and a.block_index == 0 and a.condition_id == p.condition_order[0]
-        assert a.kind == "likert" and a.value == values[a.item_id] and a.wording == wording[a.item_id]
-        assert (a.scale_min, a.scale_max) == (1, 7) and a.anchors["7"] == "Strongly agree"
+        assert a.block_index == 0 and a.condition_id == p.condition_order[0] and a.page_index == view["page"]["index"]
+        assert a.value == values[a.item_id] and a.wording == wording[a.item_id]
         assert a.position == shown.index(a.item_id) and a.answered_at is not None
+        if a.item_id in likert:
+            assert a.kind == "likert" and (a.scale_min, a.scale_max) == (1, 7) and a.anchors["7"] == "Strongly agree"
+        else:
+            assert a.kind == "slider" and (a.scale_min, a.scale_max) == (0, 100) and a.anchors["100"] in ("Very high", "Failure")
 
 
 def test_shuffled_order_differs_between_participants_and_blocks(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    def shuffled(data: dict) -> None:
+        page_of(data, "blocks")["after_each_block"]["shuffle"] = True
+
+    app, study = make_app(tmp_path, protocol=edit_protocol(tmp_path, fast_paper(tmp_path), shuffled))
     client = client_for(app)
     orders = set()
     for i in range(6):
         token = enrol(client, study, f"S{i}")
-        view = walk(client, study, token, until="questionnaire")
+        view = walk(client, study, token, until_page="block[0]")
         orders.add(tuple(item["id"] for item in view["questionnaire"]["items"]))
-    assert len(orders) > 1  # shuffle: true shuffles per participant (5! orders; 6 identical would be 1 in 120^5)
+    assert len(orders) > 1  # shuffle: true shuffles per participant (11! orders)
 
 
 def test_final_ranking_and_completion_code_only_after_the_last_write(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     token = enrol(client, study, "P5")
     seen_codes = []
     view = client.get(f"/api/p/{token}/state").json()
-    while view["state"] != "final_questionnaire":
+    while view["page"]["id"] != "final":
         seen_codes.append("completion" in view)
         _step(client, study, token, view)
         view = client.get(f"/api/p/{token}/state").json()
     assert not any(seen_codes)
     ranking = next(item for item in view["questionnaire"]["items"] if item["kind"] == "ranking")
     assert sorted(ranking["options"]) == ["A", "B", "C"]
+    assert "expect" not in str(view)  # the attention check's answer is never sent to the page
     url = f"/api/p/{token}/answers"
-    r = client.post(url, json={"questionnaire": "final", "answers": [{"item_id": "ranking", "ranking": ["A", "A", "B"]}]})
+    page = view["page"]["index"]
+    attention = {"item_id": "attention", "choice": "Red"}  # the wrong answer: stored as failed, not refused
+    r = client.post(url, json={"page": page, "answers": [{"item_id": "ranking", "ranking": ["A", "A", "B"]}, attention]})
     assert r.status_code == 422 and "each of A, B, C exactly once" in r.json()["error"]
-    r = client.post(url, json={"questionnaire": "final", "answers": [{"item_id": "comments", "text": "x"}]})
-    assert r.status_code == 422 and r.json()["missing"] == ["ranking"]
-    r = client.post(url, json={"questionnaire": "final", "answers": [{"item_id": "ranking", "ranking": ["C", "A", "B"]}]})
+    r = client.post(url, json={"page": page, "answers": [{"item_id": "comments", "text": "x"}]})
+    assert r.status_code == 422 and r.json()["missing"] == ["ranking", "attention"]
+    r = client.post(url, json={"page": page, "answers": [{"item_id": "ranking", "ranking": ["C", "A", "B"]}, attention]})
     assert r.status_code == 200
+    assert r.json()["view"]["page"]["id"] == "debrief" and "completion" not in r.json()["view"]
+    with study.sessions() as session:
+        assert participant(study, token).completion_code is None
+    r = client.post(f"/api/p/{token}/advance", json={"page": page + 1})
     done = r.json()["view"]
     code = done["completion"]["code"]
     assert done["state"] == "completed" and len(code) == 8  # paper_study: a code of one's own
     p = participant(study, token)
     assert p.completion_code == code  # committed before the response
     with study.sessions() as session:
-        rows = list(session.scalars(select(Answer).where(Answer.questionnaire == "final").order_by(Answer.value)))
+        rows = list(session.scalars(select(Answer).where(Answer.questionnaire == "final", Answer.kind == "ranking")
+                                    .order_by(Answer.value)))
+        check = session.scalars(select(Answer).where(Answer.item_id == "attention")).one()
+    assert (check.kind, check.text, check.value, check.attention_expected, check.attention_passed) == (
+        "choice", "Red", 0.0, "Purple", False)
     label_to_id = {"A": "pilot_only", "B": "copilot", "C": "ida"}
     assert [(a.value, a.condition_id, a.text) for a in rows] == [
         (1.0, "ida", "ida"), (2.0, "pilot_only", "pilot_only"), (3.0, "copilot", "copilot")]
@@ -255,12 +278,12 @@ def test_final_ranking_and_completion_code_only_after_the_last_write(tmp_path: P
 
 
 def test_views_never_reveal_modes_or_condition_ids(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     token = enrol(client, study, "P6")
     view = client.get(f"/api/p/{token}/state").json()
     texts = []
-    while view["state"] != "completed":
+    while view["page"]["id"] != "debrief":  # the debrief, after the last answer, may say what the conditions were
         texts.append(str(view))
         _step(client, study, token, view)
         view = client.get(f"/api/p/{token}/state").json()
@@ -270,7 +293,7 @@ def test_views_never_reveal_modes_or_condition_ids(tmp_path: Path) -> None:
 
 
 def test_current_block_spec_and_reproducible_seeds(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     token = enrol(client, study, "P7")
     specs = []
@@ -286,7 +309,8 @@ def test_current_block_spec_and_reproducible_seeds(tmp_path: Path) -> None:
         _step(client, study, token, view)
         view = client.get(f"/api/p/{token}/state").json()
     practice, *blocks = specs
-    assert (practice.kind, practice.mode, practice.n_episodes, practice.condition_id) == ("practice", "pilot", 5, "practice")
+    assert (practice.kind, practice.mode, practice.n_episodes, practice.until_landed, practice.condition_id) == (
+        "practice", "pilot", 10, 2, "practice")
     p = participant(study, token)
     assert [b.condition_id for b in blocks] == p.condition_order
     modes = {"pilot_only": "pilot", "copilot": "copilot", "ida": "ida"}
@@ -299,8 +323,27 @@ def test_current_block_spec_and_reproducible_seeds(tmp_path: Path) -> None:
     assert len({s.seed for s in specs}) == len(specs)
 
 
+def test_legacy_protocol_without_flow_runs_the_derived_flow(tmp_path: Path) -> None:
+    """A protocol file without flow: keeps working: it means consent → instructions → input check →
+    practice → (block → questionnaire) × n → final → completion, with the same texts and items."""
+    app, study = make_app(tmp_path, protocol=LEGACY)
+    client = client_for(app)
+    token = enrol(client, study, "OLD-FORM")
+    view = client.get(f"/api/p/{token}/state").json()
+    assert "Demo consent page" in view["consent_html"] and view["progress"]["text"] == "Page 1 of 12"
+    view = walk(client, study, token, until="text")
+    assert "How to fly" in view["text"]["html"] and view["page"]["id"] == "instructions"
+    view = walk(client, study, token, until="questionnaire")
+    assert [i["id"] for i in view["questionnaire"]["items"]] == ["ease", "control"]
+    view = walk(client, study, token)
+    assert view["completion"]["code"] == "DEMO-DONE"
+    assert [t.to_state for t in transitions(study, token)] == [
+        "consent", "text", "input_check", "practice", "block", "questionnaire", "block", "questionnaire",
+        "block", "questionnaire", "questionnaire", "completed"]
+
+
 def test_no_practice_and_no_questionnaires_are_skipped(tmp_path: Path) -> None:
-    data = yaml.safe_load(DEMO.read_text())
+    data = yaml.safe_load(LEGACY.read_text())
     data["practice"] = {"episodes": 0}
     data["questionnaires"] = {}
     path = tmp_path / "lean.yaml"
@@ -311,7 +354,7 @@ def test_no_practice_and_no_questionnaires_are_skipped(tmp_path: Path) -> None:
     view = walk(client, study, token)
     assert view["state"] == "completed"
     assert [t.to_state for t in transitions(study, token)] == [
-        "consent", "instructions", "input_check", "block", "block", "block", "completed"]
+        "consent", "text", "input_check", "block", "block", "block", "completed"]
     assert transitions(study, token)[3].detail["input_check"]["device"] == "keyboard"
 
 
@@ -361,7 +404,7 @@ def test_open_link_same_id_same_participant_and_cookie_for_anonymous(tmp_path: P
 
 
 def test_required_participant_id(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=write_protocol(tmp_path, require_participant_id=True))
+    app, study = make_app(tmp_path, protocol=edit_protocol(tmp_path, DEMO, lambda d: d.update(require_participant_id=True)))
     client = client_for(app)
     with study.sessions() as session:
         link = session.scalars(select(Link).where(Link.kind == "open")).one()
@@ -388,7 +431,7 @@ def test_single_use_link(tmp_path: Path) -> None:
 
 
 def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> None:
-    path = write_protocol(tmp_path, name="live.yaml")
+    path = edit_protocol(tmp_path, DEMO, lambda d: None, name="live.yaml")
     app1, study1 = make_app(tmp_path, protocol=path)
     c1 = client_for(app1)
     early = enrol(c1, study1, "EARLY")
@@ -436,12 +479,12 @@ def test_simultaneous_double_submit_moves_once(tmp_path: Path) -> None:
     app, study = make_app(tmp_path)
     client = client_for(app)
     token = enrol(client, study, "DOUBLE")
-    walk(client, study, token, until="instructions")
+    walk(client, study, token, until="text")
     with ThreadPoolExecutor(8) as pool:
-        codes = list(pool.map(lambda _: client_for(app).post(f"/api/p/{token}/advance", json={"from": "instructions"}).status_code,
+        codes = list(pool.map(lambda _: client_for(app).post(f"/api/p/{token}/advance", json={"page": 1}).status_code,
                               range(8)))
     assert sorted(codes) == [200] + [409] * 7
-    assert [t.to_state for t in transitions(study, token)] == ["consent", "instructions", "input_check"]
+    assert [t.to_state for t in transitions(study, token)] == ["consent", "text", "input_check"]
 
 
 def test_input_check_records_latency_and_enforces_the_limit(tmp_path: Path) -> None:
@@ -455,19 +498,22 @@ def test_input_check_records_latency_and_enforces_the_limit(tmp_path: Path) -> N
     walk(client, study, token, until="input_check")
     url = f"/api/p/{token}/advance"
     detail = {"device": "gamepad", "passed": ["left", "right", "main"], "gamepad_id": "Xbox 360 Controller"}
-    r = client.post(url, json={"from": "input_check", "detail": detail})
+    r = client.post(url, json={"page": 2, "detail": detail})
     assert r.status_code == 422 and "not been measured" in r.json()["error"]
-    r = client.post(url, json={"from": "input_check", "detail": {**detail, "latency_ms": 420}})
+    r = client.post(url, json={"page": 2, "detail": {**detail, "latency_ms": 420}})
     assert r.status_code == 422 and "too slow" in r.json()["error"] and "420 ms" in r.json()["error"]
-    r = client.post(url, json={"from": "input_check", "detail": {**detail, "latency_ms": "fast"}})
+    r = client.post(url, json={"page": 2, "detail": {**detail, "latency_ms": "fast"}})
     assert r.status_code == 422 and "latency_ms" in r.json()["error"]
-    r = client.post(url, json={"from": "input_check", "detail": {**detail, "latency_ms": 23.456}})
+    r = client.post(url, json={"page": 2, "detail": {**detail, "latency_ms": 23.456}})
     assert r.status_code == 200 and r.json()["view"]["state"] == "practice"
     assert transitions(study, token)[-1].detail["input_check"] == {**detail, "latency_ms": 23.5}
 
 
 def test_redirect_url_carries_the_participants_code(tmp_path: Path) -> None:
-    path = write_protocol(tmp_path, completion={"code": None, "redirect_url": "https://recruit.example/done?cc={code}"})
+    def redirect(data: dict) -> None:
+        page_of(data, "completion").update(code=None, redirect_url="https://recruit.example/done?cc={code}")
+
+    path = edit_protocol(tmp_path, DEMO, redirect)
     app, study = make_app(tmp_path, protocol=path)
     client = client_for(app)
     view = walk(client, study, enrol(client, study, "R1"))

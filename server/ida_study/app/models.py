@@ -3,7 +3,8 @@
 Nouns: a ProtocolVersion (content-hashed snapshot of a protocol file); Links handed out to
 participants; a Participant (token, assigned order, seed, journey state); their Transitions
 between journey states; Connections (websocket sessions, for disconnect logs); Blocks and their
-Episodes; every Step of every episode; Answers to questionnaire items.
+Episodes; every Step of every episode; Answers to questionnaire items; PageVisits (time on each
+page of the study flow).
 """
 
 from __future__ import annotations
@@ -64,10 +65,15 @@ class Participant(Base):
     order_index: Mapped[int] = mapped_column(Integer)  # row of the protocol's order table
     condition_order: Mapped[list] = mapped_column(JSON)  # condition ids, in block order
     seed: Mapped[int] = mapped_column(Integer)
-    # Journey: consent → instructions → input_check → practice → block/questionnaire … →
-    # final_questionnaire → completed; or declined / excluded / abandoned.
+    # Journey (study/steps.py): the index of the current step of the participant's page sequence,
+    # its id and state (consent, text, questionnaire, input_check, practice, block, completed), or
+    # declined / excluded.
     state: Mapped[str] = mapped_column(String(40), default="consent")
+    page_index: Mapped[int] = mapped_column(Integer, default=0)
+    page_id: Mapped[str | None] = mapped_column(String(200))
     block_index: Mapped[int] = mapped_column(Integer, default=0)  # current test block (0-based)
+    # Answers typed on the current page but not yet submitted: {"page_index": i, "answers": {...}}
+    draft: Mapped[dict | None] = mapped_column(JSON)
     status: Mapped[str] = mapped_column(String(20), default="active")  # active|completed|declined|excluded|abandoned
     excluded_reason: Mapped[str | None] = mapped_column(Text)
     completion_code: Mapped[str | None] = mapped_column(String(100))
@@ -85,9 +91,27 @@ class Transition(Base):
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
     from_state: Mapped[str | None] = mapped_column(String(40))
     to_state: Mapped[str] = mapped_column(String(40))
+    page_index: Mapped[int | None] = mapped_column(Integer)  # the step entered (study/steps.py)
+    page_id: Mapped[str | None] = mapped_column(String(200))
     block_index: Mapped[int | None] = mapped_column(Integer)
     detail: Mapped[dict | None] = mapped_column(JSON)
     at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class PageVisit(Base):
+    """One page of the participant's sequence, from entering it to leaving it (oTree's PageTimes)."""
+
+    __tablename__ = "page_visits"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    page_index: Mapped[int] = mapped_column(Integer)
+    page_id: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(40))  # the step's state: consent, text, questionnaire, ...
+    block_index: Mapped[int | None] = mapped_column(Integer)
+    condition_id: Mapped[str | None] = mapped_column(String(100))
+    entered_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    left_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    timeout_happened: Mapped[bool] = mapped_column(Boolean, default=False)
 
 
 class Connection(Base):
@@ -178,16 +202,20 @@ class Answer(Base):
     __tablename__ = "answers"
     id: Mapped[int] = mapped_column(primary_key=True)
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
-    questionnaire: Mapped[str] = mapped_column(String(100))  # "block" | "final" | protocol's id
+    questionnaire: Mapped[str] = mapped_column(String(100))  # the questionnaire's id in the flow
+    page_index: Mapped[int | None] = mapped_column(Integer)  # the step it was asked on
     block_index: Mapped[int | None] = mapped_column(Integer)  # test block the answer is about
     condition_id: Mapped[str | None] = mapped_column(String(100))  # condition that block ran
     item_id: Mapped[str] = mapped_column(String(100))
-    kind: Mapped[str] = mapped_column(String(20))  # likert | ranking | text
+    kind: Mapped[str] = mapped_column(String(20))  # likert | slider | number | choice | text | ranking
     wording: Mapped[str] = mapped_column(Text)
-    scale_min: Mapped[int | None] = mapped_column(Integer)
-    scale_max: Mapped[int | None] = mapped_column(Integer)
+    scale_min: Mapped[float | None] = mapped_column(Float)
+    scale_max: Mapped[float | None] = mapped_column(Float)
     anchors: Mapped[list | dict | None] = mapped_column(JSON)
-    value: Mapped[float | None] = mapped_column(Float)  # Likert value, or rank (1 = best)
-    text: Mapped[str | None] = mapped_column(Text)  # free text, or the ranked condition id
+    value: Mapped[float | None] = mapped_column(Float)  # likert/slider/number value, choice index, or rank
+    text: Mapped[str | None] = mapped_column(Text)  # free text, the option chosen, or the ranked condition id
+    choices: Mapped[list | None] = mapped_column(JSON)  # options chosen (multiple choice)
+    attention_expected: Mapped[object | None] = mapped_column(JSON)  # an attention check's expected answer
+    attention_passed: Mapped[bool | None] = mapped_column(Boolean)
     position: Mapped[int | None] = mapped_column(Integer)  # 0-based position shown
     answered_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

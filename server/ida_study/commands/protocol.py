@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 
 from ida_study.study.counterbalance import block_sequence, order_table
 from ida_study.study.protocol import Protocol, ProtocolError, load_protocol
+from ida_study.study.steps import plan
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,6 +22,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     check.add_argument("path", help="protocol YAML file")
     check.set_defaults(func=run_check)
+
+
+def _items(q) -> str:
+    kinds = Counter(item.kind for item in q.items)
+    checks = sum(item.is_attention_check for item in q.items)
+    text = ", ".join(f"{n} {k}" for k, n in kinds.items())
+    extra = [f"{checks} attention check{'s' if checks != 1 else ''}"] if checks else []
+    extra += [f"{len(q.checks)} cross-item check{'s' if len(q.checks) != 1 else ''}"] if q.checks else []
+    extra += ["shuffled"] if q.shuffle else []
+    extra += [f"times out after {q.timeout_seconds:g} s"] if q.timeout_seconds else []
+    return f"{len(q.items)} items ({text})" + (f"; {', '.join(extra)}" if extra else "")
+
+
+def page_summary(page) -> str:
+    """One line about a flow page, for `protocol check`."""
+    kind = page.kind
+    if kind == "questionnaire":
+        return f"questionnaire '{page.id}': {_items(page)}"
+    if kind == "text":
+        extra = [f"Continue after {page.min_seconds:g} s"] if page.min_seconds else []
+        extra += [f"times out after {page.timeout_seconds:g} s"] if page.timeout_seconds else []
+        return f"text '{page.id}'" + (f" ({', '.join(extra)})" if extra else "")
+    if kind == "practice":
+        length = (f"until {page.until.landed} landings (at most {page.until.max_episodes} episodes)"
+                  if page.until else f"{page.episodes} episodes")
+        return f"practice '{page.id}': {length}, mode {page.mode}"
+    if kind == "blocks":
+        out = "blocks: the counterbalanced test blocks"
+        if page.instructions:
+            out += f"; instructions before the first block of {', '.join(page.instructions)}"
+        if page.after_each_block is not None:
+            out += f"; after each block questionnaire '{page.after_each_block.id}': {_items(page.after_each_block)}"
+        return out
+    if kind == "completion":
+        code = f"code {page.code}" if page.code else "a code of their own for each participant"
+        return f"completion: {code}" + (f", then to {page.redirect_url}" if page.redirect_url else "")
+    return kind
 
 
 def describe(protocol: Protocol, digest: str) -> str:
@@ -37,14 +76,16 @@ def describe(protocol: Protocol, digest: str) -> str:
         if c.mode == "ida":
             extra += f", goals {c.goal_space_text()}"
         lines.append(f"    {c.label}  {c.id} (mode {c.mode}{extra})")
-    q = protocol.questionnaires
     lines += [
-        f"  practice: {protocol.practice.episodes} pilot-only episodes",
         f"  blocks: {protocol.blocks_per_condition} per condition ({protocol.block_repeat}), "
         f"{protocol.episodes_per_block} episodes each, {protocol.n_blocks} blocks in all",
-        f"  questionnaires: after each block {len(q.block.items) if q.block else 0} items"
-        f"{' (shuffled)' if q.block and q.block.shuffle else ''}; final {len(q.final.items) if q.final else 0} items",
+        "  flow" + ("" if "flow" in protocol.model_fields_set else " (derived: the file has no flow:)") + ":",
     ]
+    for i, page in enumerate(protocol.pages):
+        lines.append(f"    {i + 1}. {page_summary(page)}")
+    n_steps = len(plan(protocol, block_sequence(order_table(protocol)[0], protocol.blocks_per_condition,
+                                                protocol.block_repeat)))
+    lines.append(f"  a participant sees {n_steps} pages (the blocks page expanded)")
     table = order_table(protocol)
     lines.append(f"  counterbalancing: {protocol.counterbalancing}, {len(table)} orders "
                  f"(recruit in multiples of {len(table)} for balance):")

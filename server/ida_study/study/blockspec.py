@@ -20,7 +20,9 @@ class BlockSpec:
     gamma: float = 0.2
     goals: np.ndarray = field(default_factory=lambda: PAD_POSITIONS.copy())  # IA goal space
     goal_space: str = "pads"  # how the goals were specified, for the episode record
-    n_episodes: int = 5
+    n_episodes: int = 5  # episodes to play (with until_landed: at most)
+    until_landed: int | None = None  # a practice that ends after this many landings
+    landed_before: int = 0  # landings in this block's episodes already saved (a reconnect)
     steps_per_second: int = 50
     step_limit: int = 1000
     show_interventions: bool = False

@@ -81,8 +81,8 @@ def enrol(
 ) -> tuple[Participant, bool]:
     """The participant this link visit belongs to, created (and assigned) if new; returns (p, created).
 
-    Raises JourneyError(400) when the protocol requires a recruiting-site id and none was given,
-    and JourneyError(410) for a newcomer on a link of a study this server no longer runs.
+    Raises JourneyError(BAD_LINK) when the protocol requires a recruiting-site id and none was given,
+    and JourneyError(NOT_RUNNING) for a newcomer on a link of a study this server no longer runs.
     """
     if link.kind == "single":
         existing = session.scalars(
@@ -92,7 +92,7 @@ def enrol(
             return existing, False
     external_id = (external_id or "").strip() or None
     if external_id is not None and len(external_id) > 200:
-        raise journey.JourneyError(400, "the participant id in the link is longer than 200 characters")
+        raise journey.JourneyError(journey.ErrorKind.BAD_LINK, "the participant id in the link is longer than 200 characters")
     own = session.get(ProtocolVersion, link.protocol_version_id)
     assert own is not None
     if link.kind == "open" and external_id is not None:
@@ -110,12 +110,12 @@ def enrol(
     if current is not None and version.name != current.name:
         # A link of another study: its participants may finish, but nobody new joins it here.
         raise journey.JourneyError(
-            410, f"This link belongs to the study '{version.name}', which is not running on this server."
+            journey.ErrorKind.NOT_RUNNING, f"This link belongs to the study '{version.name}', which is not running on this server."
         )
     protocol = protocol_from_snapshot(version.snapshot)
     if link.kind == "open" and external_id is None and protocol.require_participant_id:
         raise journey.JourneyError(
-            400,
+            journey.ErrorKind.BAD_LINK,
             f"This study link must be opened from the recruiting site: the "
             f"'{protocol.participant_id_param}' parameter is missing from the address.",
         )

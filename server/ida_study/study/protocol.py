@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, get_args
 
 import numpy as np
 import yaml
@@ -26,6 +26,21 @@ from pydantic import (
 )
 
 from ida_study.envs import PAD_POSITIONS
+from ida_study.study.flow import (
+    TIMED_KINDS,
+    AfterBlockQuestionnaire,
+    BlocksPage,
+    CompletionPage,
+    ConsentPage,
+    InputCheckPage,
+    Item,
+    Page,
+    PracticePage,
+    QuestionnairePage,
+    TextPage,
+    default_page_ids,
+    https_url,
+)
 
 Mode = Literal["pilot", "copilot", "ida"]
 SLUG = r"^[A-Za-z0-9_.-]+$"
@@ -114,111 +129,40 @@ class InputConfig(_Strict):
     max_latency_ms: float | None = Field(default=None, gt=0, le=10_000)
 
 
-class LikertItem(_Strict):
-    kind: Literal["likert"] = "likert"
-    id: str = Field(pattern=SLUG, max_length=100)
-    text: str = Field(min_length=1)
-    scale_min: int = 1
-    scale_max: int = 7
-    # Anchor labels by scale value; by default the two ends (and the middle of an odd scale).
-    anchors: dict[int, str] | None = None
-    required: bool = True
-    widget: Literal["radio", "slider"] = "radio"
-
-    @model_validator(mode="after")
-    def _scale(self) -> LikertItem:
-        if self.scale_max - self.scale_min < 1:
-            raise ValueError(f"scale_max ({self.scale_max}) must be above scale_min ({self.scale_min})")
-        for value in self.anchors or {}:
-            if not self.scale_min <= value <= self.scale_max:
-                raise ValueError(
-                    f"anchor {value} is outside the scale {self.scale_min}..{self.scale_max}"
-                )
-        return self
-
-    def anchor_labels(self) -> dict[int, str]:
-        """Anchors to show and store: the file's, or the default disagree/agree ends."""
-        if self.anchors is not None:
-            return dict(sorted(self.anchors.items()))
-        out = {self.scale_min: "Strongly disagree", self.scale_max: "Strongly agree"}
-        if (self.scale_max - self.scale_min) % 2 == 0:
-            out[(self.scale_min + self.scale_max) // 2] = "Neither agree nor disagree"
-        return dict(sorted(out.items()))
-
-
-class TextItem(_Strict):
-    kind: Literal["text"] = "text"
-    id: str = Field(pattern=SLUG, max_length=100)
-    text: str = Field(min_length=1)
-    required: bool = False
-    max_length: int = Field(default=2000, ge=1, le=20_000)
-
-
-class RankingItem(_Strict):
-    """A forced ranking of the blinded test conditions (by label); rank 1 is the best."""
-
-    kind: Literal["ranking"] = "ranking"
-    id: str = Field(pattern=SLUG, max_length=100)
-    text: str = Field(min_length=1)
-    required: bool = True
-
-
-def _item_kind(value: object) -> str:
-    # Items without a ``kind`` are Likert items, the common case.
-    if isinstance(value, dict):
-        return str(value.get("kind", "likert"))
-    return str(getattr(value, "kind", "likert"))
-
-
-Item = Annotated[
-    Annotated[LikertItem, Tag("likert")] | Annotated[TextItem, Tag("text")] | Annotated[RankingItem, Tag("ranking")],
-    Discriminator(_item_kind, custom_error_type="item_kind", custom_error_message="kind must be likert, text or ranking"),
-]
-
-
 class Questionnaire(_Strict):
+    """A questionnaire of a protocol without ``flow:`` (``questionnaires.block`` / ``.final``)."""
+
     title: str = "Questionnaire"
     intro: str = ""  # Markdown shown above the items
     shuffle: bool = False  # shuffle item order per participant (and block); positions are logged
     items: list[Item] = Field(min_length=1)
-
-    @field_validator("items")
-    @classmethod
-    def _unique_ids(cls, items: list) -> list:
-        seen: set[str] = set()
-        for item in items:
-            if item.id in seen:
-                raise ValueError(f"item id {item.id!r} is used twice")
-            seen.add(item.id)
-        return items
 
 
 class Questionnaires(_Strict):
     block: Questionnaire | None = None  # after every test block, about that block
     final: Questionnaire | None = None  # once, after the last block
 
-    @model_validator(mode="after")
-    def _ranking_only_final(self) -> Questionnaires:
-        if self.block is not None:
-            for item in self.block.items:
-                if item.kind == "ranking":
-                    raise ValueError(f"ranking item {item.id!r} belongs in the final questionnaire")
-        return self
-
 
 class Completion(_Strict):
-    # A fixed code (e.g. the recruiting site's), or None to give every participant their own.
+    """``completion:`` of a protocol without ``flow:`` (in a flow: the completion page)."""
+
     code: str | None = Field(default=None, max_length=100)
-    # Where to send the participant after the last write is confirmed; "{code}" is replaced.
     redirect_url: str | None = None
     message: str = "Thank you! Your responses have been saved."
 
+    _https = field_validator("redirect_url")(https_url)
+
 
 class Texts(_Strict):
-    consent: str = Field(min_length=1)  # Markdown
-    instructions: str = Field(min_length=1)  # Markdown
+    # Without ``flow:`` the consent and instructions pages come from here (both required then).
+    consent: str | None = Field(default=None, min_length=1)  # Markdown
+    instructions: str | None = Field(default=None, min_length=1)  # Markdown
     declined: str = "You chose not to take part. Nothing else about you was stored. You may close this page."
     excluded: str = "This session has ended. Thank you for your time."
+
+
+# Top-level keys of a protocol without ``flow:`` whose content a flow holds in its pages.
+LEGACY_FLOW_KEYS = ("practice", "questionnaires", "completion")
 
 
 class Protocol(_Strict):
@@ -231,7 +175,6 @@ class Protocol(_Strict):
     show_interventions: bool = False
     countdown_s: float = Field(default=1.0, ge=0.0, le=30.0)  # pause before each episode
     conditions: list[Condition] = Field(min_length=1)
-    practice: Practice = Practice()
     blocks_per_condition: int = Field(default=1, ge=1, le=20)
     # "cycle": the whole order repeats (ABC ABC); "grouped": each condition's blocks run together (AA BB CC).
     block_repeat: Literal["cycle", "grouped"] = "cycle"
@@ -240,10 +183,14 @@ class Protocol(_Strict):
     fixed_order: list[str] | None = None  # condition ids, for counterbalancing: fixed
     participant_id_param: str | None = Field(default="PROLIFIC_PID", pattern=r"^[A-Za-z0-9_]+$")
     require_participant_id: bool = False  # open link refuses visitors without the parameter
-    completion: Completion = Completion()
-    texts: Texts
+    texts: Texts = Texts()
     input: InputConfig = InputConfig()
-    questionnaires: Questionnaires = Questionnaires()
+    # The pages in order (docs/protocols.md). Without it, the flow is derived from the keys below.
+    flow: list[Page] | None = None
+    # Only without ``flow:`` (the older form; they say what the derived flow holds):
+    practice: Practice | None = None
+    completion: Completion | None = None
+    questionnaires: Questionnaires | None = None
 
     @field_validator("version", mode="before")
     @classmethod
@@ -251,23 +198,19 @@ class Protocol(_Strict):
         # `version: 1.2` in YAML is a number; it is meant as text.
         return str(v) if isinstance(v, int | float) and not isinstance(v, bool) else v
 
+    @model_validator(mode="before")
+    @classmethod
+    def _page_ids(cls, data: object) -> object:
+        if isinstance(data, dict) and isinstance(data.get("flow"), list):
+            data = {**data, "flow": [dict(p) if isinstance(p, dict) else p for p in data["flow"]]}
+            default_page_ids(data["flow"])
+        return data
+
     @model_validator(mode="after")
-    def _conditions(self) -> Protocol:
-        ids = [c.id for c in self.conditions]
-        labels = [c.label for c in self.conditions]
-        for what, values in (("id", ids), ("label", labels)):
-            dupes = sorted({v for v in values if values.count(v) > 1})
-            if dupes:
-                raise ValueError(f"conditions: {what} {dupes[0]!r} is used by more than one condition")
-        if self.counterbalancing == "fixed":
-            if self.fixed_order is None:
-                raise ValueError("fixed_order: required when counterbalancing is 'fixed'")
-            if sorted(self.fixed_order) != sorted(ids):
-                raise ValueError(
-                    f"fixed_order: must list each condition id once ({ids}), got {self.fixed_order}"
-                )
-        elif self.fixed_order is not None:
-            raise ValueError("fixed_order: only allowed when counterbalancing is 'fixed'")
+    def _derive_flow(self) -> Protocol:
+        if self.flow is None:
+            # A frozen model: the derived flow is set once, here, and never changes after.
+            object.__setattr__(self, "flow", derived_flow(self))
         return self
 
     def condition(self, condition_id: str) -> Condition:
@@ -281,6 +224,46 @@ class Protocol(_Strict):
     def n_blocks(self) -> int:
         return len(self.conditions) * self.blocks_per_condition
 
+    @property
+    def pages(self) -> list:
+        """The flow's pages, in order (declared, or derived from a protocol without ``flow:``)."""
+        assert self.flow is not None
+        return list(self.flow)
+
+    @property
+    def blocks_page(self) -> BlocksPage:
+        return next(p for p in self.pages if isinstance(p, BlocksPage))
+
+
+def derived_flow(p: Protocol) -> list:
+    """The flow a protocol without ``flow:`` means: consent → instructions → input check →
+    practice → (block → questionnaire) × n → final questionnaire → completion."""
+    if p.texts.consent is None or p.texts.instructions is None:
+        raise ValueError("texts.consent and texts.instructions are required without a flow")
+    practice = p.practice or Practice()
+    qs = p.questionnaires or Questionnaires()
+    completion = p.completion or Completion()
+    pages: list = [
+        ConsentPage(kind="consent", id="consent", text=p.texts.consent),
+        TextPage(kind="text", id="instructions", text=p.texts.instructions),
+        InputCheckPage(kind="input_check", id="input_check"),
+    ]
+    if practice.episodes > 0:
+        pages.append(PracticePage(kind="practice", id="practice", episodes=practice.episodes, label=practice.label))
+    after = None
+    if qs.block is not None:
+        after = AfterBlockQuestionnaire(id="block", **qs.block.model_dump(exclude={"items"}), items=qs.block.items)
+    pages.append(BlocksPage(kind="blocks", id="blocks", after_each_block=after))
+    if qs.final is not None:
+        pages.append(QuestionnairePage(kind="questionnaire", id="final", **qs.final.model_dump(exclude={"items"}),
+                                       items=qs.final.items))
+    pages.append(CompletionPage(kind="completion", id="completion", code=completion.code,
+                                redirect_url=completion.redirect_url, message=completion.message))
+    return pages
+
+
+# -- problems: every one of a file, each with its path and line ----------------------------------
+
 
 def _format_loc(loc: tuple) -> str:
     out = ""
@@ -292,34 +275,191 @@ def _format_loc(loc: tuple) -> str:
     return out
 
 
+_UNION_LISTS = ("items", "flow")
+
+
 def _drop_union_tags(loc: tuple) -> tuple:
     """Remove the tags pydantic adds to the path inside tagged unions (they are not keys in the file)."""
     out: list = []
     for i, part in enumerate(loc):
-        after_item = i >= 2 and loc[i - 2] == "items" and isinstance(loc[i - 1], int)
+        after_union_item = i >= 2 and loc[i - 2] in _UNION_LISTS and isinstance(loc[i - 1], int) and isinstance(part, str)
         after_goal = i >= 1 and loc[i - 1] == "goal_space"
-        if (after_item and part in ("likert", "text", "ranking")) or (after_goal and part in ("pads", "faux")):
+        if after_union_item or (after_goal and part in ("pads", "faux")):
             continue
         out.append(part)
     return tuple(out)
 
 
-def _problems(err: ValidationError, data: object) -> list[tuple[str, str]]:
+def _pydantic_problems(err: ValidationError) -> list[tuple[tuple, str]]:
     problems = []
     for e in err.errors():
-        # Tagged unions add the tag ("likert") to the path; it is not a key in the file.
         loc = _drop_union_tags(tuple(e["loc"]))
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
             msg = "unknown field (check the spelling; see docs/protocols.md)"
         elif e["type"] == "missing":
             msg = "required field is missing"
-        problems.append((_format_loc(loc), msg))
+        problems.append((loc, msg))
     return problems
 
 
+def _dupes(values: list) -> list[int]:
+    """Indices of values seen before (the second and later uses)."""
+    seen: set = set()
+    out = []
+    for i, v in enumerate(values):
+        if not isinstance(v, str | int):
+            continue
+        if v in seen:
+            out.append(i)
+        seen.add(v)
+    return out
+
+
+def _items_problems(where: tuple, q: object, *, ranking_ok: bool, ranking_why: str) -> list[tuple[tuple, str]]:
+    """Unique item ids, checks that name real items, rankings only where the conditions are known."""
+    if not isinstance(q, dict) or not isinstance(q.get("items"), list):
+        return []
+    out: list[tuple[tuple, str]] = []
+    items = q["items"]
+    ids = [it.get("id") if isinstance(it, dict) else None for it in items]
+    for i in _dupes(ids):
+        out.append(((*where, "items", i, "id"), f"item id {ids[i]!r} is used twice in this questionnaire"))
+    for i, it in enumerate(items):
+        if isinstance(it, dict) and it.get("kind") == "ranking" and not ranking_ok:
+            out.append(((*where, "items", i), f"ranking item {it.get('id')!r} {ranking_why}"))
+    kinds = {it.get("id"): it.get("kind", "likert") for it in items if isinstance(it, dict)}
+    for j, check in enumerate(q.get("checks") or [] if isinstance(q.get("checks"), list) else []):
+        if not isinstance(check, dict) or not isinstance(check.get("items"), list):
+            continue
+        for k, item_id in enumerate(check["items"]):
+            if item_id not in kinds:
+                out.append(((*where, "checks", j, "items", k), f"{item_id!r} is not an item of this questionnaire"))
+        if check.get("rule") == "less_or_equal":
+            for k, item_id in enumerate(check["items"]):
+                if kinds.get(item_id) not in (None, "likert", "number", "slider"):
+                    out.append(((*where, "checks", j, "items", k),
+                                f"less_or_equal compares numbers; {item_id!r} is a {kinds[item_id]} item"))
+    return out
+
+
+def _structure_problems(data: dict) -> list[tuple[tuple, str]]:
+    """Rules about the file as a whole, checked on the raw YAML so that they are reported together
+    with the field errors (pydantic's model-level checks would only run on an otherwise valid file)."""
+    out: list[tuple[tuple, str]] = []
+    conditions = data.get("conditions") if isinstance(data.get("conditions"), list) else []
+    cond_ids = [c.get("id") if isinstance(c, dict) else None for c in conditions]
+    for what in ("id", "label"):
+        values = [c.get(what) if isinstance(c, dict) else None for c in conditions]
+        for i in _dupes(values):
+            out.append((("conditions", i, what), f"{what} {values[i]!r} is used by more than one condition"))
+    cb = data.get("counterbalancing", "williams")
+    fixed = data.get("fixed_order")
+    if cb == "fixed":
+        if fixed is None:
+            out.append((("fixed_order",), "required when counterbalancing is 'fixed'"))
+        elif not isinstance(fixed, list) or sorted(map(str, fixed)) != sorted(map(str, cond_ids)):
+            out.append((("fixed_order",), f"must list each condition id once ({cond_ids}), got {fixed}"))
+    elif fixed is not None:
+        out.append((("fixed_order",), "only allowed when counterbalancing is 'fixed'"))
+
+    flow = data.get("flow")
+    texts = data.get("texts") if isinstance(data.get("texts"), dict) else {}
+    if flow is None:
+        if "texts" not in data:
+            out.append((("texts",), "required field is missing (or declare the pages in flow:)"))
+        else:
+            for key in ("consent", "instructions"):
+                if key not in texts:
+                    out.append((("texts", key), "required field is missing (or declare the pages in flow:)"))
+        qs = data.get("questionnaires") if isinstance(data.get("questionnaires"), dict) else {}
+        out += _items_problems(("questionnaires", "block"), qs.get("block"), ranking_ok=False,
+                               ranking_why="belongs in the final questionnaire")
+        out += _items_problems(("questionnaires", "final"), qs.get("final"), ranking_ok=True, ranking_why="")
+        return out
+    if not isinstance(flow, list):
+        return out  # pydantic says what flow must be
+    for key in LEGACY_FLOW_KEYS:
+        if key in data:
+            out.append(((key,), f"not used with flow: (put it in the flow's {key.rstrip('s')} page)"))
+    for key in ("consent", "instructions"):
+        if key in texts:
+            out.append((("texts", key), "not used with flow: (put it in a consent or text page)"))
+    pages = [p if isinstance(p, dict) else {} for p in flow]
+    kinds = [p.get("kind") for p in pages]
+    n_blocks = kinds.count("blocks")
+    if n_blocks != 1:
+        out.append((("flow",), f"the flow needs exactly one blocks page (the test blocks), it has {n_blocks}"))
+    if "consent" not in kinds:
+        out.append((("flow",), "the flow needs a consent page, first"))
+    elif kinds[0] != "consent":
+        out.append((("flow", kinds.index("consent"), "kind"), "the consent page must be the first page"))
+    for i, kind in enumerate(kinds):
+        if kind in ("consent", "input_check", "completion") and kinds.index(kind) != i:
+            out.append((("flow", i, "kind"), f"a flow has at most one {kind} page"))
+    if "completion" in kinds and kinds.index("completion") != len(kinds) - 1:
+        out.append((("flow", kinds.index("completion"), "kind"), "the completion page must be the last page"))
+    if "input_check" in kinds:
+        first_game = next((i for i, k in enumerate(kinds) if k in ("practice", "blocks")), None)
+        if first_game is not None and kinds.index("input_check") > first_game:
+            out.append((("flow", kinds.index("input_check"), "kind"),
+                        "the input check must come before the practice and the blocks"))
+    filled_pages = [dict(p) for p in pages]
+    default_page_ids(filled_pages)
+    filled = [p.get("id") for p in filled_pages]
+    inner = [(p.get("after_each_block") or {}).get("id", "block") if p.get("kind") == "blocks"
+             and isinstance(p.get("after_each_block"), dict) else None for p in pages]
+    all_ids = filled + [x for x in inner if x is not None]
+    for i in _dupes(all_ids):
+        where = ("flow", i, "id") if i < len(filled) else ("flow", inner.index(all_ids[i]), "after_each_block", "id")
+        out.append((where, f"page id {all_ids[i]!r} is used by more than one page"))
+    blocks_at = kinds.index("blocks") if "blocks" in kinds else len(kinds)
+    for i, page in enumerate(pages):
+        kind = page.get("kind")
+        if page.get("timeout_seconds") is not None and kind not in TIMED_KINDS:
+            out.append((("flow", i, "timeout_seconds"),
+                        f"not allowed on a {kind} page (only text and questionnaire pages time out; "
+                        "a game page ends when its episodes are played)"))
+        if kind == "practice" and page.get("mode", "pilot") not in get_args(Mode):
+            out.append((("flow", i, "mode"), f"mode must be one of {', '.join(get_args(Mode))}, got {page.get('mode')!r}"))
+        if kind == "questionnaire":
+            out += _items_problems(("flow", i), page, ranking_ok=i > blocks_at,
+                                   ranking_why="ranks the conditions: put it in a questionnaire after the blocks page")
+        elif kind == "blocks":
+            out += _items_problems(("flow", i, "after_each_block"), page.get("after_each_block"), ranking_ok=False,
+                                   ranking_why="ranks all conditions: put it in a questionnaire after the blocks page")
+            instructions = page.get("instructions")
+            if isinstance(instructions, dict):
+                for key in instructions:
+                    if key not in cond_ids:
+                        out.append((("flow", i, "instructions", key),
+                                    f"{key!r} is not a condition id (the conditions: {', '.join(map(str, cond_ids))})"))
+    return out
+
+
+def _line_of(root: yaml.Node | None, loc: tuple) -> int | None:
+    """1-based line of the deepest node of ``loc`` in the composed YAML (the key, for a mapping entry)."""
+    node, line = root, None
+    for part in loc:
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                if key.value == str(part):
+                    line = key.start_mark.line + 1
+                    node = value
+                    break
+            else:
+                return line if line is not None else (node.start_mark.line + 1)
+        elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and 0 <= part < len(node.value):
+            node = node.value[part]
+            line = node.start_mark.line + 1
+        else:
+            break
+    return line
+
+
 def parse_protocol(text: str, source: str = "<protocol>") -> Protocol:
-    """Validate protocol YAML text; raises ProtocolError naming ``source``, the field and the problem."""
+    """Validate protocol YAML text; raises ProtocolError naming ``source`` and, for every problem,
+    its field path, its line and what is wrong."""
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -329,10 +469,28 @@ def parse_protocol(text: str, source: str = "<protocol>") -> Protocol:
         raise ProtocolError(source, [(where, f"invalid YAML: {problem}")]) from None
     if not isinstance(data, dict):
         raise ProtocolError(source, [("", "the file must be a YAML mapping (key: value lines)")])
+    problems = _structure_problems(data)
+    protocol = None
     try:
-        return Protocol.model_validate(data)
+        protocol = Protocol.model_validate(data)
     except ValidationError as exc:
-        raise ProtocolError(source, _problems(exc, data)) from None
+        problems = _pydantic_problems(exc) + problems
+    if not problems and protocol is not None:
+        return protocol
+    try:
+        root = yaml.compose(text)
+    except yaml.YAMLError:
+        root = None
+    seen: set = set()
+    located = []
+    for loc, msg in problems:
+        if (loc, msg) in seen:
+            continue
+        seen.add((loc, msg))
+        line = _line_of(root, loc)
+        located.append((line or 0, _format_loc(loc), msg + (f" (line {line})" if line else "")))
+    located.sort(key=lambda x: x[0])
+    raise ProtocolError(source, [(loc, msg) for _line, loc, msg in located])
 
 
 def content_hash(data: bytes) -> str:

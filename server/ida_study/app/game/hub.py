@@ -423,7 +423,7 @@ class GameHub:
             },
             "aborted": aborted,
         })
-        if completed >= spec.n_episodes:  # every episode saved but the block never closed (a crash)
+        if session.block_complete:  # every episode saved but the block never closed (a crash)
             session.phase = Phase.FINISHING
             self._finish_block(client, None)
         else:

@@ -93,6 +93,7 @@ class GameSession:
         self.spec = spec
         self.block_id = block_id
         self.completed = completed  # completed (not aborted) episodes of this block
+        self.landed = spec.landed_before  # of them, landed (a practice may end after N landings)
         self.writer = writer
         self.send = send
         self.finish = finish  # given the last episode's closing job; commits it with the block's end
@@ -219,7 +220,8 @@ class GameSession:
         assert handle is not None
         self.episode = None
         self.completed += 1
-        last = self.completed >= self.spec.n_episodes
+        self.landed += outcome == "landed"
+        last = self.block_complete
         self.send(
             {
                 "type": "outcome",
@@ -238,6 +240,12 @@ class GameSession:
             self.writer.submit(job)
             self.phase = Phase.OUTCOME
             self.phase_until = now + self.outcome_s
+
+    @property
+    def block_complete(self) -> bool:
+        """Every episode played, or (a practice ``until``) enough landings."""
+        until = self.spec.until_landed
+        return self.completed >= self.spec.n_episodes or (until is not None and self.landed >= until)
 
     def abort_episode(self) -> None:
         """Queue the open episode (if any) as aborted; its steps so far are kept."""

@@ -45,12 +45,12 @@ from ida_study.app.models import (
     ProtocolVersion,
     Transition,
 )
+from ida_study.app.routes.errors import http_status
 from ida_study.export import export_zip
 from ida_study.study import journey
 from ida_study.study.assignment import _as_utc
 from ida_study.study.counterbalance import block_sequence, order_table
 from ida_study.study.links import create_single_links, link_path, open_link_for
-from ida_study.study.protocol import protocol_from_snapshot
 from ida_study.study.setup import StudyContext
 
 router = APIRouter()
@@ -165,11 +165,11 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
     stale_cutoff = now - timedelta(seconds=study.settings.stale_after_s)
     out = []
     for p in participants:
-        protocol = protocol_from_snapshot(p.protocol_version.snapshot)
         row: dict[str, Any] = {
             "id": p.id,
             "external_id": p.external_id,
             "state": p.state,
+            "page": journey.page_label(p),  # e.g. "4/12 questionnaire block[1]"
             "status": p.status,
             "order_index": p.order_index,
             "block_index": p.block_index,
@@ -185,17 +185,11 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
             "outcomes": dict(outcomes.get(p.id, {})),
             "block": None,
         }
-        if p.state in (journey.PRACTICE, journey.BLOCK):
-            kind = "practice" if p.state == journey.PRACTICE else "test"
-            index = 0 if kind == "practice" else p.block_index
-            if kind == "practice":
-                cond_id, label, n_eps = "practice", protocol.practice.label, protocol.practice.episodes
-            else:
-                cond_id = p.condition_order[index]
-                label, n_eps = protocol.condition(cond_id).label, protocol.episodes_per_block
+        spec = journey.current_block(session, p)
+        if spec is not None:
             row["block"] = {
-                "kind": kind, "index": index, "condition_id": cond_id, "label": label,
-                "episodes_done": per_block[(p.id, kind, index)], "n_episodes": n_eps,
+                "kind": spec.kind, "index": spec.block_index, "condition_id": spec.condition_id, "label": spec.label,
+                "episodes_done": per_block[(p.id, spec.kind, spec.block_index)], "n_episodes": spec.n_episodes,
             }
         out.append(row)
     return out
@@ -338,7 +332,7 @@ def exclude(participant_id: int, request: Request, payload: Annotated[Any, Body(
         try:
             journey.exclude(session, p, body.reason)
         except journey.JourneyError as exc:
-            return JSONResponse({"error": exc.message}, status_code=exc.status)
+            return JSONResponse({"error": exc.message, "kind": exc.kind}, status_code=http_status(exc.kind))
         session.commit()
         return JSONResponse({"ok": True, "id": p.id, "status": p.status, "excluded_reason": p.excluded_reason})
 

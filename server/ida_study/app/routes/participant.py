@@ -4,9 +4,12 @@
     GET  /p/{token}                   the study page (web/index.html)
     GET  /api/p/{token}/state         the current state and what to show (docs/api.md)
     POST /api/p/{token}/consent       {"agree": bool}
-    POST /api/p/{token}/advance       {"from": state, "detail": {...}}
-    POST /api/p/{token}/answers       {"questionnaire": "block"|"final", "block_index": k, "answers": [...]}
+    POST /api/p/{token}/advance       {"page": i, "detail": {...}, "timeout_happened": bool}
+    POST /api/p/{token}/answers       {"page": i, "answers": [...], "timeout_happened": bool}
+    PUT  /api/p/{token}/draft         {"page": i, "answers": {item id: answer so far}}
     POST /api/p/{token}/heartbeat     the page is still open (sent every minute)
+
+Errors are the journey's kinds (study/errors.py) mapped to HTTP by app/routes/errors.py.
 
 Unknown tokens get a plain HTML page with 404 (JSON {"error": ...} under /api).
 """
@@ -15,20 +18,46 @@ from __future__ import annotations
 
 import html
 from datetime import UTC, datetime
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Body, Request
+from fastapi import APIRouter, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ida_study.app.models import Link, Participant
+from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.study import journey
+from ida_study.study import questionnaire as qn
 from ida_study.study.links import enrol
 from ida_study.study.setup import StudyContext
 
-router = APIRouter()
+
+class _ParticipantRoute(APIRoute):
+    """Answers an invalid request body as the participant API answers every error:
+    ``422 {"error": "invalid request body: <field>: <problem>; ...", "kind": "invalid"}``."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def route(request: Request) -> Response:
+            try:
+                return await handler(request)
+            except RequestValidationError as exc:
+                problems = []
+                for e in exc.errors():
+                    loc = [str(x) for x in e["loc"] if x != "body"]
+                    problems.append(f"{'.'.join(loc) or 'body'}: {e['msg']}")
+                return _api_error(422, "invalid request body: " + "; ".join(problems),
+                                  {"kind": journey.ErrorKind.INVALID})
+
+        return route
+
+
+router = APIRouter(route_class=_ParticipantRoute)
 COOKIE_PREFIX = "ida_p_"  # remembers an anonymous visitor of an open link, per link
 
 
@@ -80,7 +109,7 @@ def open_link(link_token: str, request: Request) -> Response:
                 session.commit()
         except journey.JourneyError as exc:
             session.rollback()
-            return html_page(exc.status, "Cannot start the study", exc.message)
+            return html_page(http_status(exc.kind), "Cannot start the study", exc.message)
         response = RedirectResponse(f"/p/{p.token}", status_code=303)
         if link.kind == "open" and not external_id:
             response.set_cookie(cookie_name, p.token, max_age=30 * 86400, httponly=True, samesite="lax")
@@ -117,7 +146,8 @@ def _with_participant(request: Request, token: str, action) -> JSONResponse:
             session.rollback()
             p = _participant(session, token)
             assert p is not None
-            return _api_error(exc.status, exc.message, {**exc.detail, "view": journey.state_view(session, p)})
+            return _api_error(http_status(exc.kind), exc.message,
+                              {"kind": exc.kind, **exc.detail, "view": journey.state_view(session, p)})
         if p.state not in journey.TERMINAL or p.status == "completed":
             _touch(p)
         session.commit()  # the answer is confirmed only after this returns
@@ -125,9 +155,9 @@ def _with_participant(request: Request, token: str, action) -> JSONResponse:
         return JSONResponse(body)
 
 
-@router.get("/api/p/{token}/state")
+@router.get("/api/p/{token}/state", responses={404: {"model": ErrorOut}})
 def get_state(token: str, request: Request) -> JSONResponse:
-    """The participant's current state and what the page must show for it."""
+    """The participant's current page and what to show on it (docs/api.md)."""
     study = _study(request)
     with study.sessions() as session:
         p = _participant(session, token)
@@ -143,7 +173,7 @@ def get_state(token: str, request: Request) -> JSONResponse:
         return JSONResponse(view, headers={"Cache-Control": "no-store"})
 
 
-@router.post("/api/p/{token}/heartbeat")
+@router.post("/api/p/{token}/heartbeat", responses={404: {"model": ErrorOut}})
 def heartbeat(token: str, request: Request) -> JSONResponse:
     """The open page says the participant is still there (every minute), so balanced assignment
     keeps counting them; a closed tab stops it, and they are released after the stale timeout."""
@@ -163,48 +193,83 @@ class ConsentIn(BaseModel):
     # strict: consent is the JSON value true, not "yes" or 1
     model_config = ConfigDict(extra="forbid", strict=True)
     agree: bool
+    page: int | None = Field(default=None, ge=0)  # the consent page's index (optional: there is one)
+
+
+class InputCheckIn(BaseModel):
+    """What the input check measured (the server checks it: docs/api.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+    device: str | None = None
+    passed: Any = None  # checked by the journey, which names what is missing
+    gamepad_id: str | None = None
+    latency_ms: Any = None
 
 
 class AdvanceIn(BaseModel):
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
-    from_state: str = Field(alias="from")
-    detail: dict[str, Any] | None = None
+    model_config = ConfigDict(extra="forbid")
+    page: int = Field(ge=0)  # the index of the page the participant is on (a stale tab gets 409)
+    detail: InputCheckIn | None = None  # the input check's result
+    timeout_happened: bool = False  # the page's countdown ran out
 
 
-def _parse(payload: Any, model: type[BaseModel]) -> BaseModel | JSONResponse:
-    try:
-        return model.model_validate(payload)
-    except ValidationError as exc:
-        problems = [f"{'.'.join(str(x) for x in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors()]
-        return _api_error(422, "invalid request body: " + "; ".join(problems))
+class AnswersIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    page: int = Field(ge=0)
+    answers: list[qn.AnswerIn] = Field(max_length=500)
+    timeout_happened: bool = False  # the countdown ran out: what is answered is stored, the rest is not required
+
+
+class DraftIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    page: int = Field(ge=0)
+    answers: dict[str, Any] = Field(max_length=500)  # item id -> the answer so far
+
+
+class ViewOut(BaseModel):
+    """A successful POST: the change is committed; ``view`` is the page to show now."""
+
+    model_config = ConfigDict(extra="allow")
+    ok: bool
+    view: dict
+
+
+ERRORS = {404: {"model": ErrorOut, "description": "no participant with this token"},
+          409: {"model": ErrorOut, "description": "not possible on the current page (kind: out_of_date, not_now, "
+                                                  "too_early, ended); `view` is the current page"},
+          422: {"model": ErrorOut, "description": "invalid body or answers (kind: invalid, check_failed); "
+                                                  "nothing was stored"}}
 
 
 # Handlers are plain functions: FastAPI runs them on its thread pool, so database work never
 # blocks the event loop that runs the game's ticks.
-@router.post("/api/p/{token}/consent")
-def post_consent(token: str, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
-    body = _parse(payload, ConsentIn)
-    if isinstance(body, JSONResponse):
-        return body
-    return _with_participant(request, token, lambda s, p: journey.consent(s, p, body.agree))
+@router.post("/api/p/{token}/consent", response_model=ViewOut, responses=ERRORS)
+def post_consent(token: str, body: ConsentIn, request: Request) -> JSONResponse:
+    """Consent given (to the next page) or refused (declined: only the refusal is kept)."""
+    return _with_participant(request, token, lambda s, p: journey.consent(s, p, body.agree, body.page))
 
 
-@router.post("/api/p/{token}/advance")
-def post_advance(token: str, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
-    body = _parse(payload, AdvanceIn)
-    if isinstance(body, JSONResponse):
-        return body
-    return _with_participant(request, token, lambda s, p: journey.advance(s, p, body.from_state, body.detail))
+@router.post("/api/p/{token}/advance", response_model=ViewOut, responses=ERRORS)
+def post_advance(token: str, body: AdvanceIn, request: Request) -> JSONResponse:
+    """Continue from a text page or the input check, or report a text page's timeout."""
+    detail = body.detail.model_dump(exclude_none=True) if body.detail is not None else None
+    return _with_participant(
+        request, token, lambda s, p: journey.advance(s, p, body.page, detail, body.timeout_happened))
 
 
-@router.post("/api/p/{token}/answers")
-def post_answers(token: str, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
-    body = _parse(payload, journey.AnswersIn)
-    if isinstance(body, JSONResponse):
-        return body
+@router.post("/api/p/{token}/answers", response_model=ViewOut, responses=ERRORS)
+def post_answers(token: str, body: AnswersIn, request: Request) -> JSONResponse:
+    """Submit a questionnaire page's answers (all of them at once), then go to the next page."""
+    return _with_participant(
+        request, token, lambda s, p: journey.submit_answers(s, p, body.page, body.answers, body.timeout_happened))
+
+
+@router.put("/api/p/{token}/draft", response_model=ViewOut, responses=ERRORS)
+def put_draft(token: str, body: DraftIn, request: Request) -> JSONResponse:
+    """Keep the answers typed on a questionnaire page so far: a reload (or another device) gets them back."""
 
     def action(session: Session, p: Participant) -> dict:
-        journey.submit_answers(session, p, body)
+        journey.save_draft(session, p, body.page, body.answers)
         return {}
 
     return _with_participant(request, token, action)

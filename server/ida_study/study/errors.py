@@ -1,0 +1,28 @@
+"""What can go wrong in a participant's journey, as kinds; the routes map each kind to HTTP."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Any
+
+
+class ErrorKind(StrEnum):
+    OUT_OF_DATE = "out_of_date"  # the request was made for another page than the current one (a stale tab)
+    NOT_NOW = "not_now"  # the current page does not take this request (e.g. Continue on a game page)
+    TOO_EARLY = "too_early"  # before min_seconds, or a timeout reported before its time
+    ENDED = "ended"  # the study has ended for this participant
+    INVALID = "invalid"  # a submission with wrong or missing answers, or an unfinished input check
+    CHECK_FAILED = "check_failed"  # answers that break a questionnaire's check (its message is shown)
+    BAD_LINK = "bad_link"  # a link opened without what it needs (e.g. the recruiting-site id)
+    NOT_RUNNING = "not_running"  # a link of a study this server no longer runs
+    CONFLICT = "conflict"  # a researcher's action that does not fit (already excluded, ...)
+
+
+class JourneyError(Exception):
+    """A request the journey cannot honour: ``kind`` says why, ``message`` says it to a person."""
+
+    def __init__(self, kind: ErrorKind, message: str, detail: dict[str, Any] | None = None) -> None:
+        super().__init__(message)
+        self.kind = kind
+        self.message = message
+        self.detail = detail or {}
