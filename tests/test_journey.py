@@ -14,7 +14,6 @@ from ida_study.study import journey
 from sqlalchemy import func, select
 from study_support import (
     DEMO,
-    INPUT_DETAIL,
     LEGACY,
     PAPER,
     answers_for,

@@ -16,7 +16,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import pandas as pd
-from sqlalchemy import JSON, DateTime, select
+from sqlalchemy import JSON, DateTime, func, select
 from sqlalchemy.engine import Engine
 
 from ida_study.app.models import (
@@ -26,6 +26,7 @@ from ida_study.app.models import (
     Connection,
     Episode,
     Link,
+    PageVisit,
     Participant,
     ProtocolVersion,
     Step,
@@ -33,6 +34,14 @@ from ida_study.app.models import (
 )
 
 STEP_COLUMNS = list(STEP_FIELDS)  # every Step column but id and episode_id, in table order
+
+
+def _attention(passed: bool | None):
+    """Per participant: how many attention checks they answered (``passed`` None), passed or failed."""
+    cond = [Answer.participant_id == Participant.id, Answer.attention_passed.is_not(None)]
+    if passed is not None:
+        cond.append(Answer.attention_passed.is_(passed))
+    return select(func.count()).where(*cond).correlate(Participant).scalar_subquery()
 
 
 def _queries() -> dict[str, object]:
@@ -43,8 +52,9 @@ def _queries() -> dict[str, object]:
             P.id.label("participant_id"), P.external_id, P.link_id, Link.kind.label("link_kind"),
             P.protocol_version_id, PV.name.label("protocol_name"), PV.version.label("protocol_version"),
             PV.content_hash.label("protocol_hash"), P.order_index, P.condition_order, P.seed, P.state,
-            P.block_index, P.status, P.excluded_reason, P.completion_code, P.user_agent, P.created_at,
-            P.last_seen_at, P.completed_at,
+            P.page_index, P.page_id, P.block_index, P.status, P.excluded_reason, P.completion_code,
+            _attention(None).label("attention_checks"), _attention(False).label("attention_failed"),
+            P.user_agent, P.created_at, P.last_seen_at, P.completed_at,
         ).join(PV, P.protocol_version_id == PV.id).outerjoin(Link, P.link_id == Link.id).order_by(P.id),
         "protocol_versions": select(
             PV.id.label("protocol_version_id"), PV.name, PV.version, PV.content_hash, PV.source_path,
@@ -55,8 +65,14 @@ def _queries() -> dict[str, object]:
         ).order_by(Link.id),
         "transitions": select(
             Transition.id.label("transition_id"), Transition.participant_id, Transition.from_state,
-            Transition.to_state, Transition.block_index, Transition.detail, Transition.at,
+            Transition.to_state, Transition.page_index, Transition.page_id, Transition.block_index,
+            Transition.detail, Transition.at,
         ).order_by(Transition.id),
+        "page_visits": select(
+            PageVisit.id.label("page_visit_id"), PageVisit.participant_id, PageVisit.page_index, PageVisit.page_id,
+            PageVisit.kind, PageVisit.block_index, PageVisit.condition_id, PageVisit.entered_at, PageVisit.left_at,
+            PageVisit.timeout_happened,
+        ).order_by(PageVisit.id),
         "connections": select(
             Connection.id.label("connection_id"), Connection.participant_id, Connection.opened_at,
             Connection.closed_at, Connection.close_reason, Connection.user_agent,
@@ -77,9 +93,10 @@ def _queries() -> dict[str, object]:
             *[getattr(Step, c) for c in STEP_COLUMNS],
         ).join(Episode, Step.episode_id == Episode.id).order_by(Step.episode_id, Step.t, Step.id),
         "answers": select(
-            Answer.id.label("answer_id"), Answer.participant_id, Answer.questionnaire, Answer.block_index,
-            Answer.condition_id, Answer.item_id, Answer.kind, Answer.wording, Answer.scale_min,
-            Answer.scale_max, Answer.anchors, Answer.value, Answer.text, Answer.position, Answer.answered_at,
+            Answer.id.label("answer_id"), Answer.participant_id, Answer.questionnaire, Answer.page_index,
+            Answer.block_index, Answer.condition_id, Answer.item_id, Answer.kind, Answer.wording, Answer.scale_min,
+            Answer.scale_max, Answer.anchors, Answer.value, Answer.text, Answer.choices, Answer.position,
+            Answer.attention_expected, Answer.attention_passed, Answer.answered_at,
         ).order_by(Answer.id),
     }
 
