@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 from pathlib import Path
 
+import pytest
 import yaml
 from game_support import LiveServer, test_controller
 from ida_study.app.config import Settings
@@ -18,11 +19,16 @@ from sqlalchemy.orm import Session
 DEMO = Path(__file__).resolve().parents[1] / "study_protocols" / "demo.yaml"
 
 
-def _fast_protocol(tmp_path: Path) -> Path:
-    doc = yaml.safe_load(DEMO.read_text())
+def _fast_protocol(tmp_path: Path, base: Path = DEMO, waits: bool = False) -> Path:
+    """``base`` at 240 steps/s with 0.5 s episodes, one episode per block (the same pages otherwise)."""
+    doc = yaml.safe_load(base.read_text())
     doc.update(steps_per_second=240, step_limit=120, countdown_s=0.0, episodes_per_block=1)
-    doc["practice"] = {"episodes": 1}
-    path = tmp_path / "fast.yaml"
+    for page in doc["flow"]:
+        if page["kind"] == "practice" and "episodes" in page:
+            page["episodes"] = 1
+        if not waits:
+            page.pop("min_seconds", None)
+    path = tmp_path / f"fast-{base.name}"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 
@@ -44,7 +50,7 @@ def test_bots_complete_the_whole_study(tmp_path):
     assert [r.error for r in reports] == [None] * 3
     assert all(r.completion_code == "DEMO-DONE" for r in reports)
     for r in reports:
-        assert r.states[:3] == ["consent", "instructions", "input_check"]
+        assert r.states[:3] == ["consent", "text", "input_check"]
         assert [(b.kind, len(b.outcomes)) for b in r.blocks] == [("practice", 1), ("test", 1), ("test", 1), ("test", 1)]
 
     with Session(create_engine(settings.db)) as s:
@@ -148,10 +154,10 @@ def test_admin_sees_live_game_sessions(tmp_path):
                 path = link_path(open_link_for(s, study.current_version(s)), study.protocol)
                 s.commit()
             token = http.get(path.replace("{{%PROLIFIC_PID%}}", "adm-1")).headers["location"].split("/")[-1]
-            http.post(f"/api/p/{token}/consent", json={"agree": True})
-            http.post(f"/api/p/{token}/advance", json={"from": "instructions"})
-            http.post(f"/api/p/{token}/advance", json={"from": "input_check",
-                                                       "detail": {"device": "keyboard", "passed": ["left", "right", "main"]}})
+            assert http.post(f"/api/p/{token}/consent", json={"agree": True}).status_code == 200
+            assert http.post(f"/api/p/{token}/advance", json={"page": 1}).status_code == 200
+            assert http.post(f"/api/p/{token}/advance", json={
+                "page": 2, "detail": {"device": "keyboard", "passed": ["left", "right", "main"]}}).status_code == 200
 
             async def play_and_look():
                 task = asyncio.create_task(play_block(f"ws://127.0.0.1:{server.port}/ws/game/{token}",
@@ -173,3 +179,125 @@ def test_admin_sees_live_game_sessions(tmp_path):
     assert sess["block_kind"] == "practice" and sess["condition_id"] == "practice"
     assert set(seen["ticks"]) >= {"ticks", "late_fraction", "late_lane_busy", "tick_ms_p99", "sim_wall_ms_p99",
                                   "sim_cpu_ms_p99"}
+
+
+def _serve(tmp_path: Path, protocol: Path):
+    settings = Settings(db=f"sqlite:///{tmp_path / 'flow.db'}", protocol=protocol, admin_token="test-admin")
+    controller = test_controller()
+    app = create_app(settings, controller=controller, outcome_s=0.0)
+    study = app.state.study
+    with study.sessions() as s:
+        from ida_study.study.links import open_link_for
+
+        path = link_path(open_link_for(s, study.current_version(s)), study.protocol)
+        s.commit()
+    return settings, controller, app, path
+
+
+SHIPPED = sorted((DEMO.parent).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("shipped", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_bots_complete_every_shipped_protocol(tmp_path, shipped):
+    """Bots answer every page kind of each shipped protocol (attention checks correctly, given the
+    protocol) and complete it; every answer is stored typed."""
+    from ida_study.bot_script import expected_answers
+    from ida_study.export import export_tables
+    from ida_study.study.protocol import load_protocol
+
+    protocol_path = _fast_protocol(tmp_path, shipped)
+    settings, controller, app, path = _serve(tmp_path, protocol_path)
+    protocol = load_protocol(protocol_path)[0]
+    with LiveServer(app) as server:
+        reports = asyncio.run(run_bots(server.url + path, 2, "noisy", controller.expert, seed=3,
+                                       expected=expected_answers(protocol)))
+    assert [r.error for r in reports] == [None, None]
+    assert all(r.completion_code for r in reports)
+    t = export_tables(create_engine(settings.db))
+    assert set(t["participants"]["status"]) == {"completed"}
+    answers = t["answers"]
+    kinds = {i.kind for page in protocol.pages for q in ([page] if page.kind == "questionnaire" else
+             [page.after_each_block] if page.kind == "blocks" and page.after_each_block else []) for i in q.items}
+    assert set(answers["kind"]) == kinds
+    checks = answers[answers["attention_passed"].notna()]
+    n_checks = sum(i.is_attention_check for page in protocol.pages if page.kind == "questionnaire" for i in page.items)
+    assert len(checks) == 2 * n_checks and checks["attention_passed"].astype(bool).all()
+    assert (t["participants"]["attention_failed"] == 0).all()
+    assert (t["participants"]["attention_checks"] == n_checks).all()
+    visits = t["page_visits"]
+    assert visits.groupby("participant_id").size().tolist() == [len(r.states) for r in reports]
+
+
+SCRIPT = """
+pages:
+  consent: {agree: true}
+  about_you:
+    - answers: {years_gaming: 5, years_gaming_again: 6, attention_likert: 4}
+      expect_error: do not match
+    - answers: {years_gaming: 5, years_gaming_again: 5, attention_likert: 2, devices: [Phone, Computer]}
+  instructions:
+    - wait: false
+      expect_error: read the page
+    - {}
+  round: {answers: {ease: 6}}
+  round[1]: {answers: {ease: 2, tlx_mental: 35}}
+  final:
+    - answers: {ranking: [B, B]}
+      expect_error: exactly once
+    - answers: {ranking: [B, A], word: " Lander "}
+  break: {timeout: true}
+end: completed
+"""
+
+
+def test_scripted_bots_follow_the_script_and_fail_loudly(tmp_path):
+    """`ida-study bots --script`: answers per page, submissions expected to fail, a page left to time
+    out; a script whose expectation does not hold makes the command fail and say where."""
+    import subprocess
+    import sys
+
+    import torch
+    from ida_study.export import export_tables
+
+    controller = test_controller()
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    sd = controller.expert.state_dict()
+    torch.save({"actor": {k: v for k, v in sd.items() if k.startswith(("latent_pi.", "mu.", "log_std."))},
+                "critic": {k: v for k, v in sd.items() if k.startswith(("qf0.", "qf1."))},
+                "net_arch": [m.out_features for m in controller.expert.latent_pi if hasattr(m, "out_features")],
+                "obs_dim": 9, "act_dim": 2}, weights / "expert.pt")
+    protocol = _fast_protocol(tmp_path, DEMO.parent / "showcase.yaml", waits=True)
+    settings, _controller, app, path = _serve(tmp_path, protocol)
+    good = tmp_path / "good.yaml"
+    good.write_text(SCRIPT)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SCRIPT.replace("years_gaming_again: 6", "years_gaming_again: 5"))  # now it is accepted
+    cmd = [sys.executable, "-m", "ida_study.cli", "bots", "--pilot", "keyboard", "--weights", str(weights)]
+    with LiveServer(app) as server:
+        ok = subprocess.run(cmd + ["--url", server.url + path, "--script", str(good), "--protocol", str(protocol)],
+                            capture_output=True, text=True, timeout=240)
+        fail = subprocess.run(cmd + ["--url", server.url + path, "--script", str(bad)],
+                              capture_output=True, text=True, timeout=240)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert "1/1 bots completed" in ok.stdout and "code SHOWCASE-DONE" in ok.stdout
+    assert fail.returncode == 1
+    assert ("script pages.about_you[0]: the submission of page 'about_you' was expected to fail (with 'do not match') "
+            "but was accepted") in fail.stdout
+
+    t = export_tables(create_engine(settings.db))
+    first = t["participants"]["participant_id"].iloc[0]
+    a = t["answers"][t["answers"]["participant_id"] == first].set_index(["questionnaire", "item_id", "block_index"],
+                                                                       drop=False)
+    assert a.loc[("about_you", "years_gaming_again")]["value"].item() == 5
+    assert a.loc[("about_you", "attention_likert")]["attention_passed"].item() in (False, "False")
+    assert a.loc[("about_you", "devices")]["choices"].item() == '["Computer","Phone"]'  # the protocol's order
+    assert a.loc[("round", "ease", 0)]["value"] == 6 and a.loc[("round", "ease", 1)]["value"] == 2
+    assert a.loc[("round", "tlx_mental", 1)]["value"] == 35
+    assert a.loc[("final", "word")]["attention_passed"].item() in (True, "True")
+    ranks = a[a["kind"] == "ranking"].sort_values("value")
+    assert ranks["text"].tolist() == ["ida", "pilot_only"]  # B first, then A
+    visits = t["page_visits"][t["page_visits"]["participant_id"] == first].set_index("page_id")
+    assert visits.loc["break", "timeout_happened"] and not visits.loc["debrief", "timeout_happened"]
+    assert (visits.loc["break", "left_at"] - visits.loc["break", "entered_at"]).total_seconds() >= 4.7
+    assert t["participants"].set_index("participant_id").loc[first, "attention_failed"] == 1

@@ -4,8 +4,8 @@ real websockets, exactly as a browser would (for end-to-end tests, load and rehe
 `run_participant(link_url, ...)` enrols through a participant link and walks the whole journey:
 consent, instructions, the input check (over its websocket), practice and every block (playing
 each episode with a `make_pilot(kind)` surrogate on the frames' observations; the bots of one
-process share one batched pilot, `PilotPool`), questionnaires
-with valid random answers, the final ranking, until the completion code. `play_block(ws_url,
+process share one batched pilot, `PilotPool`), every other page of the study's flow (by
+`ida_study.bot_script`: valid random answers, or a bot script's), until the completion code. `play_block(ws_url,
 pilot)` plays just the game part. `run_bots(...)` runs N participants concurrently.
 """
 
@@ -25,6 +25,7 @@ import numpy as np
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
+from ida_study.bot_script import PAGE_STATES, BotScript, PageBot, ScriptError
 from ida_study.pilots import make_pilot
 
 MAX_JOURNEY_STEPS = 200  # no real protocol needs this many page changes: a bound, not a target
@@ -222,24 +223,6 @@ def _bot_link(link_url: str, bot_id: str) -> str:
     return urlunsplit(parts._replace(query=urlencode(query)))
 
 
-def _answers(view: dict, rng: random.Random) -> dict:
-    """Valid random answers to every item of the questionnaire ``view``."""
-    answers = []
-    for item in view["items"]:
-        if item["kind"] == "likert":
-            answers.append({"item_id": item["id"], "value": rng.randint(item["scale_min"], item["scale_max"])})
-        elif item["kind"] == "text":
-            if item.get("required") or rng.random() < 0.5:
-                answers.append({"item_id": item["id"], "text": f"bot answer {rng.randint(0, 999)}"[: item["max_length"]]})
-        elif item["kind"] == "ranking":
-            options = list(item["options"])
-            rng.shuffle(options)
-            answers.append({"item_id": item["id"], "ranking": options})
-        else:
-            raise BotError(f"questionnaire item {item['id']!r} has an unknown kind {item['kind']!r}")
-    return {"questionnaire": view["which"], "block_index": view["block_index"], "answers": answers}
-
-
 async def _input_check(ws_url: str) -> list[str]:
     """Press left, right and the main engine on the input-check socket; the server's echo confirms each."""
     passed = []
@@ -254,11 +237,16 @@ async def _input_check(ws_url: str) -> list[str]:
 
 
 async def run_participant(
-    link_url: str, pilot: BotPilot, *, bot: int = 0, seed: int = 0, timeout: float = 30.0
+    link_url: str, pilot: BotPilot, *, bot: int = 0, seed: int = 0, timeout: float = 30.0,
+    script: BotScript | None = None, expected: dict | None = None,
 ) -> BotReport:
-    """Take part once through ``link_url`` (an open/single link, or a /p/{token} page URL)."""
+    """Take part once through ``link_url`` (an open/single link, or a /p/{token} page URL).
+
+    The pages other than the game are done by `ida_study.bot_script.PageBot`: by ``script`` where
+    it says, else valid random answers (``expected``: attention checks' answers, by questionnaire).
+    """
     report = BotReport(bot=bot)
-    rng = random.Random(seed)
+    pages = PageBot(random.Random(seed), script, expected)
     t0 = time.monotonic()
     parts = urlsplit(link_url)
     base = f"{parts.scheme}://{parts.netloc}"
@@ -275,12 +263,12 @@ async def run_participant(
             report.token = token
             api = f"/api/p/{token}"
 
-            async def post(path: str, body: dict) -> dict:
+            async def post(path: str, body: dict) -> tuple[int, dict]:
                 resp = await http.post(api + path, json=body)
-                if resp.status_code != 200:
-                    raise BotError(f"POST {path} in state {report.states[-1]!r} gave HTTP {resp.status_code}: "
-                                   f"{resp.text[:300]}")
-                return resp.json()["view"]
+                try:
+                    return resp.status_code, resp.json()
+                except ValueError:
+                    return resp.status_code, {"error": resp.text[:300]}
 
             resp = await http.get(api + "/state")
             if resp.status_code != 200:
@@ -289,27 +277,24 @@ async def run_participant(
             for _ in range(MAX_JOURNEY_STEPS):
                 state = view["state"]
                 report.states.append(state)
-                if state == "consent":
-                    view = await post("/consent", {"agree": True})
-                elif state == "instructions":
-                    view = await post("/advance", {"from": state})
-                elif state == "input_check":
-                    passed = await _input_check(f"{ws_base}/ws/input-check/{token}")
-                    view = await post("/advance", {"from": state, "detail": {"device": "keyboard", "passed": passed}})
+                if state in PAGE_STATES:
+                    view = await pages.act(view, post, lambda: _input_check(f"{ws_base}/ws/input-check/{token}"))
                 elif state in ("practice", "block"):
                     report.blocks.append(await play_block(f"{ws_base}/ws/game/{token}", pilot))
                     resp = await http.get(api + "/state")  # block_done came after the journey moved on
                     view = resp.json()
-                elif state in ("questionnaire", "final_questionnaire"):
-                    view = await post("/answers", _answers(view["questionnaire"], rng))
                 elif state == "completed":
                     report.completion_code = view["completion"]["code"]
+                    pages.finish(state)
+                    break
+                elif state == "declined" and script is not None and script.end == "declined":
+                    pages.finish(state)
                     break
                 else:
                     raise BotError(f"the study ended for this bot in state {state!r}")
             else:
                 raise BotError(f"no completion after {MAX_JOURNEY_STEPS} page changes")
-    except BotError as exc:
+    except (BotError, ScriptError) as exc:
         report.error = str(exc)
     except (httpx.HTTPError, OSError) as exc:
         report.error = f"HTTP error: {exc!r}"
@@ -317,12 +302,14 @@ async def run_participant(
     return report
 
 
-async def run_bots(link_url: str, n: int, pilot_kind: str, expert, *, seed: int = 0, stagger_s: float = 0.05) -> list[BotReport]:
-    """``n`` concurrent participants through ``link_url``, each with its own ``pilot_kind`` surrogate."""
+async def run_bots(link_url: str, n: int, pilot_kind: str, expert, *, seed: int = 0, stagger_s: float = 0.05,
+                   script: BotScript | None = None, expected: dict | None = None) -> list[BotReport]:
+    """``n`` concurrent participants through ``link_url``, each with its own ``pilot_kind`` surrogate
+    (and the same ``script``, if given; ``expected``: attention checks' answers)."""
     pool = PilotPool(pilot_kind, expert, n, seed=seed)
 
     async def one(i: int) -> BotReport:
         await asyncio.sleep(i * stagger_s)  # arrivals a little apart, as people's are
-        return await run_participant(link_url, pool.handle(i), bot=i, seed=seed + i)
+        return await run_participant(link_url, pool.handle(i), bot=i, seed=seed + i, script=script, expected=expected)
 
     return list(await asyncio.gather(*(one(i) for i in range(n))))

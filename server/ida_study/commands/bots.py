@@ -31,6 +31,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, help="folder with the expert's expert.pt (default: shipped weights)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON report per bot instead of a summary")
+    p.add_argument("--script", type=Path, help="bot script (YAML/JSON): answers per page, submissions that must "
+                   "fail, the expected end (docs/protocols.md); exit 1 when an expectation does not hold")
+    p.add_argument("--protocol", type=Path, help="the study's protocol file: bots then answer its attention checks "
+                   "correctly (the page never tells them)")
     p.set_defaults(func=run)
 
 
@@ -38,16 +42,24 @@ def run(args: argparse.Namespace) -> int:
     """Run the bots; exit 0 when every bot completed the study."""
     import torch
 
+    from ida_study.bot_script import BotScript, ScriptError, expected_answers
     from ida_study.bots import run, run_bots
     from ida_study.expert import EXPERT_FILE, load_expert
+    from ida_study.study.protocol import ProtocolError, load_protocol
 
+    try:
+        script = BotScript.load(args.script) if args.script else None
+        expected = expected_answers(load_protocol(args.protocol)[0]) if args.protocol else None
+    except (ScriptError, ProtocolError) as exc:
+        print(f"ida-study bots: {exc}", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     try:
         expert = load_expert(None if args.weights is None else args.weights / EXPERT_FILE)
     except FileNotFoundError as exc:
         print(f"ida-study bots: {exc}", file=sys.stderr)
         return 2
-    reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed))
+    reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed, script=script, expected=expected))
     outcomes = Counter(o for r in reports for b in r.blocks for o in b.outcomes)
     for r in reports:
         if args.json:
@@ -57,9 +69,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"bot {r.bot}: FAILED after {r.seconds:.0f} s in state {r.states[-1] if r.states else '-'}: {r.error}")
         else:
             n_eps = sum(len(b.outcomes) for b in r.blocks)
-            print(f"bot {r.bot}: completed in {r.seconds:.0f} s, {len(r.blocks)} blocks, {n_eps} episodes, "
-                  f"code {r.completion_code}")
-    done = sum(r.completed for r in reports)
+            end = f"code {r.completion_code}" if r.completion_code else "declined, as the script says"
+            print(f"bot {r.bot}: {'completed' if r.completion_code else 'ended'} in {r.seconds:.0f} s, {len(r.blocks)} "
+                  f"blocks, {n_eps} episodes, {end}")
+    done = sum(r.error is None and (r.completion_code is not None or (script is not None and script.end == "declined"))
+               for r in reports)
     if not args.json:
         print(f"{done}/{len(reports)} bots completed; episode outcomes: "
               + (", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) or "none"))

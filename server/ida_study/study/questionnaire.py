@@ -105,7 +105,9 @@ def view(q: Questionnaire, step: Step, protocol: Protocol, seed: int) -> dict:
     options = ranking_options(protocol, seed, q.shuffle)
     items = [_item_view(q.items[i], pos, options) for pos, i in enumerate(shown_order(q, seed, step))]
     out: dict[str, Any] = {"id": q.id, "title": q.title, "intro_html": md.markdown(q.intro), "items": items,
-                           "block_index": step.block_index, "checks": [c.message for c in q.checks]}
+                           "block_index": step.block_index,
+                           # the rules are no secret (a page may check them as it is filled in); attention checks' answers are
+                           "checks": [{"rule": c.rule, "items": list(c.items), "message": c.message} for c in q.checks]}
     if step.condition_id is not None:
         out["label"] = protocol.condition(step.condition_id).label
     return out
