@@ -110,9 +110,10 @@ def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
             page.click("#consent-agree")
 
             # Instructions; a reload lands on the same screen.
-            _screen(page, "instructions")
+            _screen(page, "text")
+            expect(page.locator("#progress")).to_have_text("Page 2 of 12")
             page.reload()
-            _screen(page, "instructions")
+            _screen(page, "text")
             _shot(page, "02-instructions")
             page.click("#continue")
 
@@ -147,7 +148,7 @@ def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
                 if block == 0:
                     _shot(page, "06-block1-playing")
                 _screen(page, "questionnaire")
-                _wait_admin(admin, pid, f"questionnaire {block + 1}")
+                _wait_admin(admin, pid, f"questionnaire block[{block}]")
                 if block == 0:
                     _shot(admin, "06-admin-questionnaire1")
                 # Only the first item answered: Continue is blocked and names the rest as missing.
@@ -170,7 +171,8 @@ def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
                 page.click("#continue")
 
             # Final questionnaire: the ranking must be touched before Continue works.
-            _screen(page, "final_questionnaire")
+            _screen(page, "questionnaire")
+            expect(page.locator("#app")).to_have_attribute("data-page", "final")
             page.click("#continue")
             expect(page.locator("#form-error")).to_contain_text("Please answer")
             expect(page.locator("fieldset.ranking-item")).to_have_class("item ranking-item missing")
@@ -206,7 +208,7 @@ def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
         assert [r for r, _ in ranking] == [1.0, 2.0, 3.0]
         assert [a.text for a in answers if a.kind == "text"] == ["The browser flew well."]
         states = [t.to_state for t in s.scalars(select(Transition).where(Transition.participant_id == pid).order_by(Transition.id))]
-        assert states[:4] == ["consent", "instructions", "input_check", "practice"] and states[-1] == "completed"
+        assert states[:4] == ["consent", "text", "input_check", "practice"] and states[-1] == "completed"
         check = s.scalars(select(Transition).where(Transition.participant_id == pid, Transition.to_state == "practice")).one()
         assert check.detail["input_check"]["device"] == "keyboard"
         assert 0 < check.detail["input_check"]["latency_ms"] < 1000  # measured by the page over the websocket
@@ -219,7 +221,8 @@ def test_untouched_slider_is_not_an_answer_and_declining_ends_politely(tmp_path:
     from study_support import client_for, enrol, make_app, walk
 
     doc = yaml.safe_load(DEMO.read_text())
-    for item in doc["questionnaires"]["block"]["items"]:
+    blocks = next(page for page in doc["flow"] if page["kind"] == "blocks")
+    for item in blocks["after_each_block"]["items"]:
         item["widget"] = "slider"
     protocol = tmp_path / "sliders.yaml"
     protocol.write_text(yaml.safe_dump(doc, sort_keys=False))

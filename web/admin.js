@@ -74,7 +74,7 @@ function render(o) {
     const eps = q.block ? `${q.block.episodes_done}/${q.block.n_episodes}` : "";
     const outs = Object.entries(q.outcomes).map(([k, v]) => `${k} ${v}`).join(", ");
     const tr = [cell(id), cell(q.external_id || ""), cell(pill(q.stale ? "stale" : q.status, statusKind)),
-      cell(q.state + (q.state === "questionnaire" ? ` ${q.block_index + 1}` : "")), cell(block), cell(eps, "num"), cell(outs),
+      cell(q.page || q.state), cell(block), cell(eps, "num"), cell(outs),
       cell(q.connected ? pill("connected", "ok") : pill("no", "")), cell(ago(q.last_seen_at, o.now)), cell(q.order_index, "num")];
     return tr;
   }));

@@ -72,7 +72,7 @@ function el(tag, attrs = {}, ...children) {
 
 function screen(name, view, ...children) {
   if (cleanup) { cleanup(); cleanup = null; }
-  app.replaceChildren(...children);
+  app.replaceChildren(...children.filter((c) => c !== null && c !== undefined && c !== false));
   app.dataset.screen = name;
   app.dataset.page = view && view.page ? view.page.id : "";
   const h = app.querySelector("h1, h2");
