@@ -91,7 +91,6 @@ flow:
 
   - kind: text
     id: instructions
-    title: How to fly
     min_seconds: 10       # Continue is enabled after 10 s, so the page is read
     text: |
       ## How to fly

@@ -28,7 +28,6 @@ N_BOTS = 4
 def _tiny_protocol(tmp_path: Path) -> Path:
     doc = yaml.safe_load(DEMO.read_text())
     doc.update(steps_per_second=240, step_limit=150, countdown_s=0.0, episodes_per_block=2)
-    doc["practice"] = {"episodes": 1}
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path

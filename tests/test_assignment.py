@@ -14,7 +14,7 @@ from ida_study.study.assignment import assign, least_filled, order_counts
 from ida_study.study.counterbalance import order_table
 from ida_study.study.protocol import load_protocol
 from sqlalchemy import func, select
-from study_support import PAPER, client_for, enrol, make_app, walk
+from study_support import PAPER, client_for, enrol, fast_paper, make_app, walk
 
 T0 = datetime(2026, 1, 1, tzinfo=UTC)
 
@@ -148,7 +148,7 @@ def test_least_filled_beats_randomising_at_arrival(tmp_path: Path) -> None:
 
 
 def test_same_link_returns_same_assignment_through_http(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, protocol=PAPER)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     tokens = [enrol(client, study, f"X{i}") for i in range(6)]
     with study.sessions() as session:
@@ -166,7 +166,7 @@ def test_same_link_returns_same_assignment_through_http(tmp_path: Path) -> None:
 def test_stale_participants_are_marked_abandoned_and_resume_on_return(tmp_path: Path) -> None:
     from ida_study.app.models import Transition
 
-    app, study = make_app(tmp_path, protocol=PAPER, stale_after_s=60.0)
+    app, study = make_app(tmp_path, protocol=fast_paper(tmp_path), stale_after_s=60.0)
     client = client_for(app)
     quiet = enrol(client, study, "QUIET")
     walk(client, study, quiet, until="questionnaire")

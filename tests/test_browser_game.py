@@ -155,7 +155,6 @@ def test_browser_participant_link_to_practice_flight(tmp_path, browser):
     ARTIFACTS.mkdir(exist_ok=True)
     doc = yaml.safe_load((Path(__file__).resolve().parents[1] / "study_protocols" / "demo.yaml").read_text())
     doc.update(steps_per_second=50, step_limit=100, countdown_s=0.5, episodes_per_block=1)
-    doc["practice"] = {"episodes": 1}
     protocol = tmp_path / "browser.yaml"
     protocol.write_text(yaml.safe_dump(doc, sort_keys=False))
     settings = Settings(db=f"sqlite:///{tmp_path / 'journey.db'}", protocol=protocol, admin_token="test-admin")

@@ -520,3 +520,88 @@ def test_redirect_url_carries_the_participants_code(tmp_path: Path) -> None:
     assert len(code) == 8 and view["completion"]["redirect_url"] == f"https://recruit.example/done?cc={code}"
     other = walk(client, study, enrol(client, study, "R2"))
     assert other["completion"]["code"] != code  # each participant their own
+
+
+def test_participant_routes_document_their_bodies_and_errors(tmp_path: Path) -> None:
+    """OpenAPI names the request models and the error answers of the participant routes."""
+    app, _study = make_app(tmp_path)
+    spec = client_for(app).get("/openapi.json").json()
+    schemas = spec["components"]["schemas"]
+    for name in ("ConsentIn", "AdvanceIn", "AnswersIn", "AnswerIn", "DraftIn", "InputCheckIn", "ErrorOut"):
+        assert name in schemas, name
+    assert set(schemas["AnswerIn"]["properties"]) == {"item_id", "value", "choice", "choices", "text", "ranking"}
+    for path, method, body in (("/api/p/{token}/consent", "post", "ConsentIn"), ("/api/p/{token}/advance", "post", "AdvanceIn"),
+                               ("/api/p/{token}/answers", "post", "AnswersIn"), ("/api/p/{token}/draft", "put", "DraftIn")):
+        op = spec["paths"][path][method]
+        assert op["requestBody"]["content"]["application/json"]["schema"]["$ref"].endswith("/" + body)
+        for code in ("200", "404", "409", "422"):
+            assert code in op["responses"], (path, code)
+        assert op["responses"]["409"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorOut")
+
+
+def test_drafts_come_back_with_the_page_until_it_is_submitted(tmp_path: Path) -> None:
+    app, study = make_app(tmp_path)
+    client = client_for(app)
+    token = enrol(client, study, "DRAFT")
+    view = walk(client, study, token, until="questionnaire")
+    page = view["page"]["index"]
+    assert view["draft"] == {}
+    url = f"/api/p/{token}/draft"
+    r = client.put(url, json={"page": page, "answers": {"ease": 4}})
+    assert r.status_code == 200 and r.json()["view"]["draft"] == {"ease": 4}
+    assert client_for(app).get(f"/api/p/{token}/state").json()["draft"] == {"ease": 4}  # another browser
+    r = client.put(url, json={"page": page, "answers": {"nope": 1}})
+    assert r.status_code == 422 and "'nope' is not an item" in r.json()["error"]
+    r = client.put(url, json={"page": page + 1, "answers": {}})
+    assert r.status_code == 409 and r.json()["kind"] == "out_of_date"
+    assert client.post(f"/api/p/{token}/answers", json=answers_for(view)).status_code == 200
+    walk(client, study, token, until="questionnaire")
+    assert client.get(f"/api/p/{token}/state").json()["draft"] == {}  # the next questionnaire starts empty
+
+
+def test_timeouts_and_min_seconds_are_checked_by_the_server(tmp_path: Path) -> None:
+    """A text page's min_seconds and a page's timeout are measured from when the server showed it:
+    too early is refused (kind too_early, with the seconds left); a timed-out questionnaire stores
+    what was answered, required or not, and the page visit says the timeout happened."""
+    from datetime import timedelta
+
+    from ida_study.app.models import PageVisit
+    from study_support import SHOWCASE
+
+    app, study = make_app(tmp_path, protocol=SHOWCASE)
+    client = client_for(app)
+    token = enrol(client, study, "CLOCK")
+    view = walk(client, study, token, until="text")
+    assert view["page"]["id"] == "instructions" and 2.5 < view["text"]["wait_seconds"] <= 3
+    r = client.post(f"/api/p/{token}/advance", json={"page": view["page"]["index"]})
+    assert r.status_code == 409 and r.json()["kind"] == "too_early" and 2 < r.json()["remaining_seconds"] <= 3
+
+    def back_date(seconds: float) -> None:  # as if the page had been shown ``seconds`` ago
+        with study.sessions() as session, session.begin():
+            visit = session.scalars(select(PageVisit).where(PageVisit.left_at.is_(None))).one()
+            visit.entered_at = visit.entered_at - timedelta(seconds=seconds)
+
+    back_date(3)
+    assert client.post(f"/api/p/{token}/advance", json={"page": view["page"]["index"]}).status_code == 200
+    view = walk(client, study, token, until_page="final")
+    page = view["page"]["index"]
+    assert view["page"]["timeout_seconds"] == 600 and 599 < view["page"]["remaining_seconds"] <= 600
+    partial = {"page": page, "answers": [{"item_id": "comments", "text": "ran out of time"}], "timeout_happened": True}
+    r = client.post(f"/api/p/{token}/answers", json=partial)
+    assert r.status_code == 409 and r.json()["kind"] == "too_early"
+    back_date(600)
+    r = client.post(f"/api/p/{token}/answers", json=partial)
+    assert r.status_code == 200 and r.json()["view"]["page"]["id"] == "break"
+    with study.sessions() as session:
+        rows = {a.item_id: a for a in session.scalars(select(Answer).where(Answer.questionnaire == "final"))}
+        visit = session.scalars(select(PageVisit).where(PageVisit.page_id == "final")).one()
+    assert set(rows) == {"comments", "word"}  # the ranking was not required any more; the unanswered attention check is stored
+    assert rows["word"].text is None and rows["word"].attention_passed is False
+    assert visit.timeout_happened is True
+    r = client.post(f"/api/p/{token}/advance", json={"page": page + 1, "timeout_happened": True})
+    assert r.status_code == 409 and r.json()["kind"] == "too_early"
+    back_date(5)
+    r = client.post(f"/api/p/{token}/advance", json={"page": page + 1, "timeout_happened": True})
+    assert r.status_code == 200 and r.json()["view"]["page"]["id"] == "debrief"
+    r = client.post(f"/api/p/{token}/advance", json={"page": page + 2, "timeout_happened": True})
+    assert r.status_code == 422 and "no time limit" in r.json()["error"]
