@@ -288,13 +288,13 @@ def test_scripted_bots_follow_the_script_and_fail_loudly(tmp_path):
     t = export_tables(create_engine(settings.db))
     first = t["participants"]["participant_id"].iloc[0]
     a = t["answers"][t["answers"]["participant_id"] == first].set_index(["questionnaire", "item_id", "block_index"],
-                                                                       drop=False)
+                                                                       drop=False).sort_index()
     assert a.loc[("about_you", "years_gaming_again")]["value"].item() == 5
-    assert a.loc[("about_you", "attention_likert")]["attention_passed"].item() in (False, "False")
+    assert a.loc[("about_you", "attention_likert")]["attention_passed"].tolist() == [False]
     assert a.loc[("about_you", "devices")]["choices"].item() == '["Computer","Phone"]'  # the protocol's order
     assert a.loc[("round", "ease", 0)]["value"] == 6 and a.loc[("round", "ease", 1)]["value"] == 2
     assert a.loc[("round", "tlx_mental", 1)]["value"] == 35
-    assert a.loc[("final", "word")]["attention_passed"].item() in (True, "True")
+    assert a.loc[("final", "word")]["attention_passed"].tolist() == [True]
     ranks = a[a["kind"] == "ranking"].sort_values("value")
     assert ranks["text"].tolist() == ["ida", "pilot_only"]  # B first, then A
     visits = t["page_visits"][t["page_visits"]["participant_id"] == first].set_index("page_id")

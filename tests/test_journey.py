@@ -439,6 +439,7 @@ def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> No
     data = yaml.safe_load(path.read_text())
     data["episodes_per_block"] = 4
     data["version"] = "1.1"
+    data["flow"].insert(1, {"kind": "text", "id": "welcome", "text": "Welcome!"})  # one page more
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     app2, study2 = make_app(tmp_path, protocol=path)
     assert study2.protocol_version_id != study1.protocol_version_id
@@ -447,6 +448,9 @@ def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> No
     walk(c2, study2, late, until="block")
     assert c2.get(f"/api/p/{early}/state").json()["block"]["n_episodes"] == 2  # v1.0
     assert c2.get(f"/api/p/{late}/state").json()["block"]["n_episodes"] == 4  # v1.1
+    assert c2.get(f"/api/p/{early}/state").json()["progress"] == {"page": 5, "of": 12, "text": "Page 5 of 12"}
+    assert c2.get(f"/api/p/{late}/state").json()["progress"] == {"page": 6, "of": 13, "text": "Page 6 of 13"}
+    assert [t.page_id for t in transitions(study2, late)][:3] == ["consent", "welcome", "instructions"]
     assert participant(study2, early).protocol_version_id == study1.protocol_version_id
     assert participant(study2, late).protocol_version_id == study2.protocol_version_id
     # The same bytes again make no new version.

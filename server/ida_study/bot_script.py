@@ -149,12 +149,15 @@ def _keep_checks(q: dict, values: dict[str, Any], given: set[str], rng: random.R
 
 
 def answers_for(q: dict, rng: random.Random, given: dict[str, Any] | None = None, *, fill: bool = True,
-                expected: dict[str, Any] | None = None) -> list[dict]:
+                expected: dict[str, tuple[str, Any]] | None = None) -> list[dict]:
     """The answers a bot submits to questionnaire view ``q``: ``given`` (the script's), the
-    attention checks' expected answers (``expected``, from the protocol) and, with ``fill``, valid
+    attention checks' expected answers (``expected``: item id -> (wording, answer), from the protocol) and, with ``fill``, valid
     random answers to the rest (optional text items only half of the time)."""
     given = dict(given or {})
-    expected = expected or {}
+    # an expected answer counts only for the item it was written for (same id and wording): a
+    # protocol file that is not the one the server runs changes nothing
+    wording = {i["id"]: i["text"] for i in q["items"]}
+    expected = {k: e for k, (text, e) in (expected or {}).items() if wording.get(k) == text}
     unknown = [k for k in given if k not in {i["id"] for i in q["items"]}]
     if unknown:
         raise ScriptError(f"questionnaire {q['id']!r} has no item {unknown[0]!r}")
@@ -171,16 +174,16 @@ def answers_for(q: dict, rng: random.Random, given: dict[str, Any] | None = None
     return [payload_answer(by_id[k], v) for k, v in values.items() if v is not None]
 
 
-def expected_answers(protocol) -> dict[str, dict[str, Any]]:
-    """Attention checks' expected answers by questionnaire id and item id, from a Protocol."""
-    out: dict[str, dict[str, Any]] = {}
+def expected_answers(protocol) -> dict[str, dict[str, tuple[str, Any]]]:
+    """Attention checks' (wording, expected answer) by questionnaire id and item id, from a Protocol."""
+    out: dict[str, dict[str, tuple[str, Any]]] = {}
     for page in protocol.pages:
         qs = [page] if page.kind == "questionnaire" else (
             [page.after_each_block] if page.kind == "blocks" and page.after_each_block else [])
         for q in qs:
             for item in q.items:
                 if item.is_attention_check:
-                    out.setdefault(q.id, {})[item.id] = item.expect
+                    out.setdefault(q.id, {})[item.id] = (item.text, item.expect)
     return out
 
 
@@ -279,4 +282,4 @@ class PageBot:
         for page_id, (key, made, listed) in self.made.items():
             if made < listed:
                 raise ScriptError(f"script: pages.{key} lists {listed} submissions, but page {page_id!r} was left "
-                                  f"after {made} (a submission expected to fail was accepted earlier?)")
+                                  f"after {made}: submission {made - 1} was accepted")

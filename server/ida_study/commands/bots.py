@@ -33,9 +33,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON report per bot instead of a summary")
     p.add_argument("--script", type=Path, help="bot script (YAML/JSON): answers per page, submissions that must "
                    "fail, the expected end (docs/protocols.md); exit 1 when an expectation does not hold")
-    p.add_argument("--protocol", type=Path, help="the study's protocol file: bots then answer its attention checks "
-                   "correctly (the page never tells them)")
+    p.add_argument("--protocol", type=Path, help="the study's protocol file, for its attention checks' answers (the "
+                   "page never tells them; default: the file `ida-study serve` runs, IDA_STUDY_PROTOCOL); an "
+                   "answer is used only for an item with the same id and wording")
     p.set_defaults(func=run)
+
+
+def _served_protocol() -> Path | None:
+    """The protocol file `ida-study serve` would run here, if it exists."""
+    from ida_study.app.config import Settings
+
+    path = Settings().protocol
+    return path if path.is_file() else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         script = BotScript.load(args.script) if args.script else None
-        expected = expected_answers(load_protocol(args.protocol)[0]) if args.protocol else None
+        protocol_file = args.protocol or _served_protocol()
+        expected = expected_answers(load_protocol(protocol_file)[0]) if protocol_file else None
     except (ScriptError, ProtocolError) as exc:
         print(f"ida-study bots: {exc}", file=sys.stderr)
         return 2
