@@ -27,6 +27,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ida_study.app.models import Block, Episode, PageVisit, Participant, Transition
+from ida_study.study import input_check
 from ida_study.study import questionnaire as qn
 from ida_study.study.blockspec import BlockSpec
 from ida_study.study.errors import ErrorKind, JourneyError
@@ -54,7 +55,6 @@ __all__ = [
     "TERMINAL", "TEXT", "ErrorKind", "JourneyError", "derive_seed",
 ]
 
-INPUT_CHECKS = ("left", "right", "main")
 # A timeout or min_seconds is measured by the server from the moment it entered the page; the page
 # starts its clock later (when it has drawn), so only rounding needs slack.
 CLOCK_SLACK_S = 0.25
@@ -118,15 +118,16 @@ def _enter(session: Session, p: Participant, step: Step, detail: dict | None = N
     p.draft = None
     if step.block_index is not None:
         p.block_index = step.block_index
+    now = _now()
+    # nothing is done on the completion page: its visit is closed at once
     session.add(PageVisit(participant_id=p.id, page_index=step.index, page_id=step.page_id, kind=step.state,
-                          block_index=step.block_index, condition_id=step.condition_id, entered_at=_now()))
+                          block_index=step.block_index, condition_id=step.condition_id, entered_at=now,
+                          left_at=now if step.state == COMPLETED else None))
     if step.state == COMPLETED:
         page: CompletionPage = step.page
         p.completion_code = page.code or secrets.token_hex(4).upper()
         p.status = "completed"
-        p.completed_at = _now()
-        _leave(session, p)  # nothing is done on the completion page: its visit is closed at once
-        session.flush()
+        p.completed_at = now
 
 
 def _next(session: Session, p: Participant, detail: dict | None = None, timeout_happened: bool = False) -> None:
@@ -193,38 +194,6 @@ def consent(session: Session, p: Participant, agree: bool, page: int | None = No
     _record(session, p, DECLINED, None, {"consent": False})
 
 
-def _input_check_detail(protocol: Protocol, detail: dict[str, Any]) -> dict[str, Any]:
-    passed = detail.get("passed") or []
-    if not isinstance(passed, list):
-        raise JourneyError(ErrorKind.INVALID, "input check: 'passed' must be a list such as [\"left\", \"right\", \"main\"]")
-    missing = [c for c in INPUT_CHECKS if c not in passed]
-    if missing:
-        raise JourneyError(ErrorKind.INVALID, f"the input check is not finished: still to try {', '.join(missing)}",
-                           {"missing": missing})
-    if detail.get("device") not in ("keyboard", "gamepad"):
-        raise JourneyError(ErrorKind.INVALID, "input check: 'device' must be 'keyboard' or 'gamepad'")
-    clean: dict[str, Any] = {"device": detail["device"], "passed": list(INPUT_CHECKS)}
-    if isinstance(detail.get("gamepad_id"), str):
-        clean["gamepad_id"] = detail["gamepad_id"][:200]
-    latency = detail.get("latency_ms")
-    if latency is not None:
-        if isinstance(latency, bool) or not isinstance(latency, int | float) or not 0 <= latency < 1e6:
-            raise JourneyError(ErrorKind.INVALID, f"input check: 'latency_ms' must be a number of milliseconds, got {latency!r}")
-        clean["latency_ms"] = round(float(latency), 1)
-    limit = protocol.input.max_latency_ms
-    if limit is not None:
-        if latency is None:
-            raise JourneyError(ErrorKind.INVALID, "input check: the connection delay has not been measured yet")
-        if latency > limit:
-            raise JourneyError(
-                ErrorKind.INVALID,
-                f"Your connection to the study server is too slow for this study (delay {latency:.0f} ms; "
-                f"at most {limit:.0f} ms). Closing other tabs or using a wired connection may help; then try again.",
-                {"latency_ms": latency, "max_latency_ms": limit},
-            )
-    return clean
-
-
 def advance(session: Session, p: Participant, page: int | None, detail: dict[str, Any] | None = None,
             timeout_happened: bool = False) -> None:
     """Continue from a text page or the input check (or from a timed page whose time is up).
@@ -244,7 +213,7 @@ def advance(session: Session, p: Participant, page: int | None, detail: dict[str
                                {"remaining_seconds": round(left, 2)})
         _next(session, p)
         return
-    clean = _input_check_detail(protocol_of(p), dict(detail or {}))
+    clean = input_check.validate(protocol_of(p).input, dict(detail or {}))
     _next(session, p, {"input_check": clean})
 
 
@@ -466,7 +435,7 @@ def state_view(session: Session, p: Participant) -> dict:
                         "wait_seconds": _remaining(session, p, page.min_seconds) if page.min_seconds else 0}
     elif isinstance(page, InputCheckPage):
         view["input"] = protocol.input.model_dump()
-        view["checks"] = list(INPUT_CHECKS)
+        view["checks"] = list(input_check.CHECKS)
         view["text_html"] = md.markdown(page.text)
     elif step.state in GAME_STATES:
         spec = current_block(session, p)

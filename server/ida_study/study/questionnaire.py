@@ -154,9 +154,9 @@ def _field_problem(item: Any, a: AnswerIn, labels: list[str]) -> str | None:
             return f"value must be from 0 to 100 in steps of {item.step}, got {v:g}"
     elif isinstance(item, NumberItem):
         if not item.accepts(v):
-            rng = f"from {item.min:g}" if item.min is not None else ""
-            rng += (" " if rng else "") + (f"to {item.max:g}" if item.max is not None else "")
-            return f"must be a {'whole ' if item.integer else ''}number{' ' + rng if rng else ''}, got {v:g}"
+            bounds = [f"from {item.min:g}"] if item.min is not None else []
+            bounds += [f"to {item.max:g}"] if item.max is not None else []
+            return f"must be a {'whole ' if item.integer else ''}number{''.join(' ' + b for b in bounds)}, got {v:g}"
     elif isinstance(item, ChoiceItem):
         chosen = v if item.multiple else [v]
         unknown = [c for c in chosen if c not in item.options]
@@ -218,13 +218,17 @@ def validate(q: Questionnaire, answers: list[AnswerIn], labels: list[str], *, ti
             problems.append(f"{a.item_id}: answered twice")
         else:
             given[a.item_id] = a
+    values: dict[str, Any] = {}  # item id -> the typed answer, for the items answered
+    wrong: set[str] = set()
     for item_id, a in given.items():
         problem = _field_problem(by_id[item_id], a, sorted(labels))
         if problem:
             problems.append(f"{item_id}: {problem}")
-    values = {item.id: v for item in q.items if (v := _answer_value(item, given.get(item.id))) is not None
-              and item.id in given and not any(p.startswith(f"{item.id}: ") for p in problems)}
-    missing = [] if timed_out else [item.id for item in q.items if item.required and item.id not in values]
+            wrong.add(item_id)
+        elif (v := _answer_value(by_id[item_id], a)) is not None:
+            values[item_id] = v
+    missing = [] if timed_out else [item.id for item in q.items
+                                    if item.required and item.id not in values and item.id not in wrong]
     if problems or missing:
         msg = "; ".join(problems)
         if missing:
