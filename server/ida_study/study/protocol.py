@@ -390,6 +390,8 @@ def _structure_problems(data: dict) -> list[tuple[tuple, str]]:
     n_blocks = kinds.count("blocks")
     if n_blocks != 1:
         out.append((("flow",), f"the flow needs exactly one blocks page (the test blocks), it has {n_blocks}"))
+    # Consent first: nothing is stored about a participant before it. (A page kind that stores
+    # nothing, such as a device check, could be allowed before it by this one rule.)
     if "consent" not in kinds:
         out.append((("flow",), "the flow needs a consent page, first"))
     elif kinds[0] != "consent":
