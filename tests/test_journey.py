@@ -3,6 +3,7 @@ required answers, completion only after the last write, blinding, versioning, li
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,9 @@ from study_support import (
     enrol,
     fast_paper,
     make_app,
+    no_waits,
     page_of,
+    play_block,
     step,
     walk,
 )
@@ -609,3 +612,57 @@ def test_timeouts_and_min_seconds_are_checked_by_the_server(tmp_path: Path) -> N
     assert r.status_code == 200 and r.json()["view"]["page"]["id"] == "debrief"
     r = client.post(f"/api/p/{token}/advance", json={"page": page + 2, "timeout_happened": True})
     assert r.status_code == 422 and "no time limit" in r.json()["error"]
+
+
+def test_practice_until_landings_ends_the_block_after_the_nth_landing(tmp_path: Path) -> None:
+    """A practice with until: {landed: N, max_episodes: M}: the journey tells the game how many
+    landings are already saved (a reconnect), and the game session ends the block at the N-th
+    landing, or after M episodes."""
+    from ida_study.app.game.session import GameSession
+    from ida_study.app.game.writer import EpisodeHandle
+    from study_support import SHOWCASE
+
+    def until(data: dict) -> None:
+        no_waits(data)
+        page_of(data, "practice")["until"] = {"landed": 2, "max_episodes": 4}
+
+    app, study = make_app(tmp_path, protocol=edit_protocol(tmp_path, SHOWCASE, until))
+    client = client_for(app)
+    token = enrol(client, study, "LANDER")
+    walk(client, study, token, until="practice")
+    with study.sessions() as session:
+        p = session.scalars(select(Participant).where(Participant.token == token)).one()
+        spec = journey.current_block(session, p)
+    assert (spec.kind, spec.n_episodes, spec.until_landed, spec.landed_before) == ("practice", 4, 2, 0)
+
+    class Writer:
+        def submit(self, job) -> None:
+            pass
+
+    def session_with(landed_before: int, completed: int) -> tuple[GameSession, list]:
+        finished: list = []
+        s = GameSession(p.id, replace(spec, landed_before=landed_before), 1, completed, Writer(), lambda msg: None,
+                        finished.append, outcome_s=0.0)
+        return s, finished
+
+    s, finished = session_with(0, 0)
+    for outcome, done in (("crashed", False), ("landed", False), ("timeout", False), ("landed", True)):
+        s.episode = EpisodeHandle()
+        s.end_episode(outcome, 0.0)
+        assert bool(finished) == done and s.block_complete == done
+    s, finished = session_with(0, 0)
+    for i in range(4):  # never landed: the block ends after max_episodes
+        s.episode = EpisodeHandle()
+        s.end_episode("crashed", 0.0)
+        assert bool(finished) == (i == 3)
+    s, finished = session_with(1, 2)  # a reconnect after one landing in two episodes
+    assert not s.block_complete
+    s.episode = EpisodeHandle()
+    s.end_episode("landed", 0.0)
+    assert finished and s.completed == 3
+    assert session_with(2, 2)[0].block_complete  # both landings saved before the reconnect: done at once
+
+    play_block(study, token, outcomes=["landed", "crashed", "landed"])  # what the game writes
+    with study.sessions() as session:
+        p = session.scalars(select(Participant).where(Participant.token == token)).one()
+        assert p.state == "text" and p.page_id == "blocks.instructions[0]"
