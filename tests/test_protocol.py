@@ -212,6 +212,13 @@ def test_cli_check_valid_prints_order_table(capsys) -> None:
     assert cli(["protocol", "check", str(PAPER)]) == 0
     out = capsys.readouterr().out
     assert "valid" in out and "williams, 6 orders" in out
+    assert "  flow:\n    1. consent\n    2. questionnaire 'demographics': 3 items (3 choice)\n" in out
+    assert "5. practice 'practice': until 2 landings (at most 10 episodes), mode pilot" in out
+    assert "after each block questionnaire 'block': 11 items (5 likert, 6 slider)" in out
+    assert "7. questionnaire 'final': 3 items (1 ranking, 1 choice, 1 text); 1 attention check" in out
+    assert "a participant sees 17 pages (the blocks page expanded)" in out
+    assert cli(["protocol", "check", str(LEGACY)]) == 0
+    assert "flow (derived: the file has no flow:):" in capsys.readouterr().out
     for row in order_table(load_protocol(PAPER)[0]):
         labels = {"pilot_only": "A", "copilot": "B", "ida": "C"}
         assert " ".join(labels[c] for c in row) in out
