@@ -71,15 +71,22 @@ def test_every_page_kind_survives_a_reload_and_exports_typed_answers(tmp_path: P
             expect(page.locator("#progress")).to_have_text("Page 1 of 15")
             reload("consent", "consent")
             _shot(page, "01-consent")
-            page.click("#consent-agree")
+            for _ in range(5):  # by keyboard: Tab to "I agree", then Enter
+                page.keyboard.press("Tab")
+                if page.evaluate("document.activeElement.id") == "consent-agree":
+                    break
+            page.keyboard.press("Enter")
 
             # -- questionnaire: choice (single, multiple), number, likert; a cross-item check
             on("questionnaire", "about_you")
             expect(page.locator("#progress")).to_have_text("Page 2 of 15")
             expect(app_el).not_to_contain_text("null")  # a page without a time limit shows no countdown
             item = lambda item_id: page.locator(f"fieldset[data-item='{item_id}']")  # noqa: E731
-            item("age_band").get_by_text("25-34").click()
-            item("devices").get_by_text("Computer").click()
+            item("age_band").locator("input").first.focus()
+            page.keyboard.press("ArrowDown")  # a radio group by keyboard: the next option, chosen
+            expect(item("age_band").locator("input[value='25-34']")).to_be_checked()
+            item("devices").locator("input[value='Computer']").focus()
+            page.keyboard.press("Space")  # a checkbox by keyboard
             item("devices").get_by_text("Phone").click()
             page.fill("#q-years_gaming", "5")
             page.fill("#q-years_gaming_again", "6")
