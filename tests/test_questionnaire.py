@@ -111,3 +111,30 @@ def test_strict_values() -> None:
     for bad in ("5", True, float("nan")):
         with pytest.raises(ValidationError):
             AnswerIn(item_id="agree", value=bad)
+
+
+def test_bots_random_answers_are_always_valid() -> None:
+    """The bots' answers (ida_study.bot_script) to a questionnaire with every item kind and every
+    check rule pass the server's validation, for many seeds; attention checks are answered as
+    expected when the bot knows the protocol (and only for the same wording)."""
+    import random
+
+    from ida_study.bot_script import answers_for
+    from ida_study.study.protocol import load_protocol
+    from ida_study.study.questionnaire import view
+    from ida_study.study.steps import Step
+    from study_support import SHOWCASE
+
+    protocol = load_protocol(SHOWCASE)[0]
+    step = Step(index=1, state="questionnaire", page=Q, page_id="q")
+    shown = view(Q, step, protocol, seed=7)
+    expected = {"colour": ("Colour", "blue"), "pets": ("Pets", ["cat", "dog"])}
+    for seed in range(200):
+        rng = random.Random(seed)
+        payload = answers_for(shown, rng, expected=expected)
+        sub = validate(Q, [AnswerIn(**a) for a in payload], ["A", "B"])
+        assert sub.values["colour"] == "blue" and sub.values["pets"] == ["cat", "dog"]
+    # an expected answer written for another wording is not used: the bot answers at random
+    colours = {next(a["choice"] for a in answers_for(shown, random.Random(seed), expected={"colour": ("Another", "blue")})
+                    if a["item_id"] == "colour") for seed in range(30)}
+    assert colours == {"red", "blue"}
