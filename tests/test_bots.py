@@ -301,3 +301,18 @@ def test_scripted_bots_follow_the_script_and_fail_loudly(tmp_path):
     assert visits.loc["break", "timeout_happened"] and not visits.loc["debrief", "timeout_happened"]
     assert (visits.loc["break", "left_at"] - visits.loc["break", "entered_at"]).total_seconds() >= 4.7
     assert t["participants"].set_index("participant_id").loc[first, "attention_failed"] == 1
+
+
+def test_a_script_may_expect_a_refusal_of_consent(tmp_path):
+    from ida_study.bot_script import BotScript
+    from ida_study.bots import run_participant, single_pilot
+
+    _settings, controller, app, path = _serve(tmp_path, _fast_protocol(tmp_path))
+    declines = BotScript.model_validate({"pages": {"consent": {"agree": False}}, "end": "declined"})
+    expects_completion = BotScript.model_validate({"pages": {"consent": {"agree": False}}})
+    with LiveServer(app) as server:
+        pilot = single_pilot("noisy", controller.expert)
+        ok = asyncio.run(run_participant(server.url + path, pilot, script=declines))
+        bad = asyncio.run(run_participant(server.url + path, pilot, bot=1, script=expects_completion))
+    assert (ok.error, ok.completion_code, ok.states) == (None, None, ["consent", "declined"])
+    assert bad.error == "the study ended for this bot in state 'declined'"
