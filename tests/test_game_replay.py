@@ -66,7 +66,7 @@ def test_replay_page_draws_the_episode(tmp_path):
         page.goto(f"{server.url}/admin/login?token=test-admin")  # the dashboard's login sets the cookie
         page.goto(f"{server.url}/static/replay.html?episode=1")
         page.wait_for_function("window.replayReady === true", timeout=10_000)
-        assert page.locator("#info").inner_text() == "stored steps reproduce the flight"
+        assert page.locator("#info").inner_text().startswith("stored steps reproduce the flight.")
         page.locator("#scrub").fill("40")
         page.screenshot(path=str(ARTIFACTS / "replay_step40.png"))
         browser.close()

@@ -95,10 +95,17 @@ async function showDetail(id) {
   const lines = [`order ${d.order_index}: ${d.condition_order.join(" → ")}   seed ${d.seed}   status ${d.status}${d.excluded_reason ? ` (${d.excluded_reason})` : ""}`, "", "transitions:"];
   for (const t of d.transitions) lines.push(`  ${t.at}  ${t.from ?? "—"} → ${t.to}${t.block_index !== null ? ` [block ${t.block_index}]` : ""}${t.detail ? `  ${JSON.stringify(t.detail)}` : ""}`);
   lines.push("", `episodes (${d.episodes.length}):`);
+  const episodeLines = lines.length;  // each episode line gets a link to its replay (replay.html)
   for (const e of d.episodes) lines.push(`  #${e.id} ${e.is_practice ? "practice" : e.condition_id} ep ${e.index_in_block}: ${e.outcome ?? "running"}, ${e.steps} steps, ${e.interventions} interventions`);
   lines.push("", `answers (${d.answers.length}):`);
   for (const a of d.answers) lines.push(`  ${a.questionnaire}${a.block_index !== null ? ` ${a.block_index}` : ""} ${a.item_id} = ${a.value ?? ""}${a.text ? ` "${a.text}"` : ""} (${a.condition_id ?? ""}, position ${a.position})`);
-  $("#detail").textContent = lines.join("\n");
+  $("#detail").replaceChildren(...lines.flatMap((line, i) => {
+    const e = d.episodes[i - episodeLines];
+    if (!e || !e.steps) return [line, "\n"];
+    const a = document.createElement("a");
+    a.href = `/static/replay.html?episode=${e.id}`; a.target = "_blank"; a.className = "replay-link"; a.textContent = "replay";
+    return [`${line}  `, a, "\n"];
+  }));
 }
 
 async function poll() {

@@ -1,13 +1,17 @@
 // The participant's game client (plain ES module, no build step).
 //
 // Exports
-//   runBlock({container, wsUrl, mapping, onEvent}) -> Promise<{completed}>
+//   runBlock({container, wsUrl, mapping, onEvent, measure}) -> Promise<{completed}>
 //     Draws the game into `container`, streams keyboard/gamepad input to the server and resolves
 //     when the server says the block is done (after its last episode is saved). It reconnects by
 //     itself after a dropped connection (the server restarts the interrupted episode). It rejects
 //     with an Error whose `.code` is "unknown_token", "no_block", "replaced" or "connection_lost".
 //     onEvent(msg) sees every server message (hello, episode, frame, outcome, block_done, error)
-//     plus {type: "reconnecting", attempt} and {type: "connected"}.
+//     plus {type: "reconnecting", attempt}, {type: "connected"} and {type: "stall", gap_ms, lost_ms}.
+//     The canvas fills the container's width (at 3:2, within the window's height) at the screen's
+//     pixel ratio; frames are drawn as the protocol's `display` section says (see display.js).
+//     `measure` (an object, for benchmarks/display.py and the tests) gets every frame's arrival,
+//     every drawn position and every changed input: {frames: [], draws: [], inputs: []}.
 //   createInputCheck({container, wsUrl, mapping, onEvent}) -> {stop(), result()}
 //     The input-check screen: shows live what the server receives (its echo of each input) and
 //     ticks off "left", "right" and "main" once the server has seen each. onEvent({type: "passed",
@@ -15,14 +19,17 @@
 //   gameUrl(token) / inputCheckUrl(token): the websocket URLs for a participant token.
 //   DEFAULT_MAPPING: the default gamepad mapping (the protocol's input.gamepad overrides it).
 //
-// Messages: client → server {"type":"input","seq","t","main","side"} and {"type":"ping","t"};
+// Messages: client → server {"type":"input","seq","t","main","side"}, {"type":"ping","t"} and
+// {"type":"stall","t","from_t","to_t","gap_ms"} (frames stopped arriving for gap_ms while playing);
 // server → client: see server/ida_study/app/game/session.py. The mode of a block is never sent.
 
 import { createInput, DEFAULT_MAPPING } from "./input.js";
-import { createRenderer } from "./render.js";
+import { createHud, createRenderer, fitCanvas } from "./render.js";
+import { createPlayout, DEFAULT_DISPLAY } from "./display.js";
 
 export { DEFAULT_MAPPING };
 
+/** @type {Record<string, [string, string]>} */
 const OUTCOME_TEXT = {
   landed: ["Landed!", "#5be37d"],
   crashed: ["Crashed", "#ff6b5b"],
@@ -31,15 +38,20 @@ const OUTCOME_TEXT = {
 };
 const RESEND_MS = 250;  // resend an unchanged input this often, so the server's record stays fresh
 const RECONNECT_TRIES = 30;
+// A connection is too slow to play when stalls cost more than this share of the last SLOW_WINDOW_MS.
+const SLOW_WINDOW_MS = 10_000, SLOW_SHARE = 0.05, STALL_NOTICE_MS = 4000;
 
 function wsBase() {
   return (location.protocol === "https:" ? "wss://" : "ws://") + location.host;
 }
+/** @param {string} token */
 export function gameUrl(token) { return `${wsBase()}/ws/game/${encodeURIComponent(token)}`; }
+/** @param {string} token */
 export function inputCheckUrl(token) { return `${wsBase()}/ws/input-check/${encodeURIComponent(token)}`; }
 
 function clientMs() { return performance.timeOrigin + performance.now(); }
 
+/** @param {string} tag @param {string} [cls] @param {string} [text] @returns {HTMLElement} */
 function el(tag, cls, text) {
   const e = document.createElement(tag);
   if (cls) e.className = cls;
@@ -47,115 +59,214 @@ function el(tag, cls, text) {
   return e;
 }
 
-function makeView(container) {
+/** The element's distance from the top of the document, in CSS pixels. @param {HTMLElement} e */
+function pageTop(e) { return e.getBoundingClientRect().top + window.scrollY; }
+
+/** @param {HTMLElement} container @param {() => void} redraw */
+function makeView(container, redraw) {
   container.replaceChildren();
   const wrap = el("div", "ida-game");
-  const canvas = el("canvas", "ida-canvas");
-  canvas.width = 600; canvas.height = 400;
+  const hud = createHud(wrap);
+  const canvas = /** @type {HTMLCanvasElement} */ (el("canvas", "ida-canvas"));
   canvas.tabIndex = 0;  // focusable, so keys reach the page without a click elsewhere
   canvas.setAttribute("aria-label", "Lunar Lander game");
   const status = el("p", "ida-status", "Connecting…");
   status.setAttribute("role", "status");
   wrap.append(canvas, status);
   container.append(wrap);
-  return { canvas, status };
+  // what is above the game on the page, the HUD and the status line stay in view with the canvas
+  const fit = fitCanvas({ canvas, wrap, box: container, onResize: redraw,
+    reserve: () => pageTop(wrap) + hud.el.offsetHeight + status.offsetHeight + 16 });
+  return { canvas, status, hud, fit };
 }
 
+/** @param {string} code @param {string} message */
 function gameError(code, message) {
-  const err = new Error(message);
+  const err = /** @type {Error & {code: string}} */ (new Error(message));
   err.code = code;
   return err;
 }
 
-/** Sends input messages: on change, and every RESEND_MS while unchanged. */
-function inputSender() {
-  let seq = 0, last = null, lastAt = 0;
+/** Sends input messages: on change, and every RESEND_MS while unchanged.
+ * @param {(seq: number, at: number, inp: {main: number, side: number}) => void} [onChange] */
+function inputSender(onChange) {
+  let seq = 0, lastAt = 0;
+  /** @type {{main: number, side: number} | null} */
+  let last = null;
   return {
+    /** @param {WebSocket | null} ws @param {{main: number, side: number}} inp */
     maybeSend(ws, inp) {
       const now = performance.now();
       const changed = !last || last.main !== inp.main || last.side !== inp.side;
       if (!ws || ws.readyState !== WebSocket.OPEN || (!changed && now - lastAt < RESEND_MS)) return;
-      ws.send(JSON.stringify({ type: "input", seq: seq++, t: clientMs(), main: inp.main, side: inp.side }));
+      ws.send(JSON.stringify({ type: "input", seq, t: clientMs(), main: inp.main, side: inp.side }));
+      if (changed && onChange) onChange(seq, now, inp);
+      seq += 1;
       last = { main: inp.main, side: inp.side }; lastAt = now;
     },
     reset() { last = null; },
   };
 }
 
-export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent = () => {} }) {
-  const view = makeView(container);
-  const renderer = createRenderer(view.canvas);
+/**
+ * @param {{container: HTMLElement, wsUrl: string, mapping?: object, onEvent?: (msg: any) => void,
+ *          measure?: {frames: object[], draws: object[], inputs: object[]} | null}} opts
+ * @returns {Promise<{completed: number}>}
+ */
+export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent = () => {}, measure = null }) {
+  /** @type {any} */
+  let hello = null, episode = null, outcome = null;
+  /** @type {import("./display.js").Sample | null} */
+  let shown = null;
+  /** @type {ReturnType<typeof createRenderer> | null} */
+  let renderer = null;
+  const view = makeView(container, () => drawNow());
+  renderer = createRenderer(view.canvas);
   const input = createInput({ mapping });
-  const sender = inputSender();
+  const sender = inputSender(measure ? (seq, at, inp) => measure.inputs.push({ seq, at, ...inp }) : undefined);
+  let playout = createPlayout({ periodMs: 20 });
   view.canvas.focus();
 
-  return new Promise((resolve, reject) => {
-    let ws = null, frame = null, hello = null, episode = null, outcome = null;
-    let countdownUntil = 0, finished = false, attempts = 0, raf = 0;
+  /** @type {WebSocket | null} */
+  let ws = null;
+  let countdownUntil = 0, finished = false, attempts = 0, raf = 0;
+  let lastArrival = NaN, lastT = -1, episodeNo = -1;
+  /** @type {{at: number, lost: number}[]} */
+  let stalls = [];
+  let stallNoticeUntil = 0;
 
+  function overlay() {
+    /** @type {{banner?: string, color?: string, sub?: string, flag?: string}} */
+    const o = {};
+    const frame = shown ? shown.frame : null;
+    if (frame && frame.intervened) o.flag = "assistant acting";
+    const now = performance.now();
+    if (outcome) {
+      const [text, color] = OUTCOME_TEXT[outcome.outcome] || [outcome.outcome, "#ffffff"];
+      Object.assign(o, { banner: text, color, sub: `${outcome.completed} of ${outcome.n_episodes} done` });
+    } else if (countdownUntil > now) {
+      o.banner = String(Math.ceil((countdownUntil - now) / 1000));
+      o.sub = "Get ready";
+    }
+    return o;
+  }
+
+  function hud() {
+    if (!hello) return;
+    const n = hello.block.n_episodes;
+    const idx = Math.min(n, episode ? episode.index + 1 : hello.block.completed + 1);
+    const frame = shown ? shown.frame : null;
+    const total = episode ? episode.step_limit / episode.steps_per_second : null;
+    const left = frame ? Math.max(0, frame.time_left) : total;
+    view.hud.set({ left: `${hello.block.label} · episode ${idx} of ${n}`,
+      right: left === null ? "" : `${left.toFixed(1)} s left`,
+      fraction: left === null || !total ? null : left / total });
+  }
+
+  function drawNow() {
+    if (!renderer) return;  // the first fit runs before the renderer exists
+    renderer.draw(shown ? shown.frame : null, overlay());
+    hud();
+  }
+
+  function slowNotice(now) {
+    stalls = stalls.filter((s) => s.at > now - SLOW_WINDOW_MS);
+    const lost = stalls.reduce((a, s) => a + s.lost, 0);
+    if (lost > SLOW_SHARE * SLOW_WINDOW_MS) {
+      view.status.textContent = "Your connection is too slow to play this game reliably: the lander kept flying "
+        + `while the picture froze (${(lost / 1000).toFixed(1)} s in the last ${SLOW_WINDOW_MS / 1000} s). `
+        + "Please close other downloads or videos, or move closer to your Wi-Fi router.";
+      view.status.classList.add("ida-warning");
+    } else {
+      const last = stalls[stalls.length - 1];
+      view.status.textContent = `Your connection paused for ${(last.lost / 1000).toFixed(1)} s; the lander kept flying meanwhile.`;
+      view.status.classList.add("ida-warning");
+    }
+    stallNoticeUntil = now + STALL_NOTICE_MS;
+  }
+
+  /** @param {any} msg @param {number} now */
+  function onFrame(msg, now) {
+    if (measure) measure.frames.push({ at: now, t: msg.t, seq: msg.seq, ep: episodeNo });
+    if (!playout.push(msg, now)) return;  // not newer than what we have: never drawn
+    const period = 1000 / hello.block.steps_per_second;
+    const stallMs = (hello.display && hello.display.stall_ms) || DEFAULT_DISPLAY.stall_ms;
+    if (lastT >= 1 && msg.t > lastT) {  // frames 0 -> 1 are the countdown, not a stall
+      const gap = now - lastArrival;
+      if (gap > stallMs) {
+        const lost = Math.max(0, gap - (msg.t - lastT) * period);
+        stalls.push({ at: now, lost });
+        if (ws && ws.readyState === WebSocket.OPEN) {
+          ws.send(JSON.stringify({ type: "stall", t: clientMs(), from_t: lastT, to_t: msg.t, gap_ms: gap }));
+        }
+        onEvent({ type: "stall", gap_ms: gap, lost_ms: lost });
+        slowNotice(now);
+      }
+    }
+    lastArrival = now; lastT = msg.t;
+  }
+
+  return new Promise((resolve, reject) => {
     // Animation frames stop in a hidden tab; this keeps input flowing (and a released key released).
     const poll = setInterval(() => { if (!finished) sender.maybeSend(ws, input.read()); }, 100);
     const onBlur = () => sender.maybeSend(ws, { main: -1, side: 0 });  // keys held when the tab lost focus
     window.addEventListener("blur", onBlur);
 
+    /** @param {(v: any) => void} fn @param {any} value */
     function end(fn, value) {
       finished = true;
       cancelAnimationFrame(raf);
       clearInterval(poll);
       window.removeEventListener("blur", onBlur);
-      input.dispose();
+      input.dispose();  // the canvas goes on fitting the window until it leaves the page
       fn(value);
-    }
-
-    function overlay() {
-      const o = {};
-      if (hello) {
-        const idx = episode ? episode.index + 1 : hello.block.completed + 1;
-        o.hud = [`${hello.block.label} · episode ${Math.min(idx, hello.block.n_episodes)} of ${hello.block.n_episodes}`,
-          frame ? `${Math.max(0, frame.time_left).toFixed(1)} s` : ""];
-      }
-      if (frame && frame.intervened) o.flag = "assistant acting";
-      const now = performance.now();
-      if (outcome) {
-        const [text, color] = OUTCOME_TEXT[outcome.outcome] || [outcome.outcome, "#ffffff"];
-        Object.assign(o, { banner: text, color, sub: `${outcome.completed} of ${outcome.n_episodes} done` });
-      } else if (countdownUntil > now) {
-        o.banner = String(Math.ceil((countdownUntil - now) / 1000));
-        o.sub = "Get ready";
-      }
-      return o;
     }
 
     function loop() {
       if (finished) return;
+      const now = performance.now();
       sender.maybeSend(ws, input.read());
-      renderer.draw(frame, overlay());
+      shown = playout.sample(now);
+      if (measure && shown && shown.pos > 0 && !outcome) {
+        measure.draws.push({ at: now, pos: shown.pos, newest: shown.newest, seq: shown.shows.seq, ep: episodeNo,
+          starved: shown.starved });
+      }
+      if (stallNoticeUntil && now > stallNoticeUntil) {
+        stallNoticeUntil = 0;
+        view.status.textContent = "";
+        view.status.classList.remove("ida-warning");
+      }
+      drawNow();
       raf = requestAnimationFrame(loop);
     }
 
+    /** @param {MessageEvent} ev */
     function onMessage(ev) {
+      const now = performance.now();
       let msg;
       try { msg = JSON.parse(ev.data); } catch { return; }
       onEvent(msg);
       switch (msg.type) {
         case "hello":
           hello = msg; attempts = 0;
+          playout = createPlayout({ display: msg.display || DEFAULT_DISPLAY, periodMs: 1000 / msg.block.steps_per_second });
           view.status.textContent = msg.aborted ? "Reconnected: the interrupted episode starts again." : "";
           break;
         case "episode":
-          episode = msg; outcome = null; frame = null;
-          renderer.setEpisode(msg);
-          countdownUntil = performance.now() + 1000 * msg.countdown_s;
+          episode = msg; outcome = null; shown = null; episodeNo += 1;
+          playout.reset(); lastT = -1; lastArrival = NaN;
+          if (renderer) renderer.setEpisode(msg);
+          countdownUntil = now + 1000 * msg.countdown_s;
           break;
         case "frame":
-          frame = msg;
+          onFrame(msg, now);
           break;
         case "outcome":
           outcome = msg;
           break;
         case "block_done":
           view.status.textContent = "Done! Saving finished.";
-          renderer.draw(frame, { banner: "Round complete", sub: "Thank you" });
+          if (renderer) renderer.draw(shown ? shown.frame : null, { banner: "Round complete", sub: "Thank you" });
           end(resolve, { completed: msg.completed });
           break;
         case "error":
@@ -172,11 +283,12 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
     }
 
     function connect() {
-      ws = new WebSocket(wsUrl);
+      const sock = new WebSocket(wsUrl);
+      ws = sock;
       sender.reset();
-      ws.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); };
-      ws.onmessage = onMessage;
-      ws.onclose = (ev) => {
+      sock.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); };
+      sock.onmessage = onMessage;
+      sock.onclose = (ev) => {
         if (finished) return;
         if (ev.code === 4000) {
           view.status.textContent = "This study is open in another tab or window; continue there.";
@@ -193,7 +305,8 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
           return;
         }
         attempts += 1;
-        frame = null; outcome = null; countdownUntil = 0;
+        shown = null; outcome = null; countdownUntil = 0;
+        playout.reset(); lastT = -1;
         view.status.textContent = "Connection lost: reconnecting… (the game is paused)";
         onEvent({ type: "reconnecting", attempt: attempts });
         setTimeout(connect, Math.min(5000, 300 * 2 ** Math.min(attempts, 4)));

@@ -102,6 +102,26 @@ class Connection(Base):
     user_agent: Mapped[str | None] = mapped_column(Text)
 
 
+class DisplayStall(Base):
+    """A stall the participant's browser saw: no frame arrived for ``gap_ms`` while playing.
+
+    ``lost_ms`` is the time the participant could not see the lander although it flew: the gap less
+    the steps it covered (``(to_t - from_t)`` periods). Reported by the browser (docs/game.md).
+    """
+
+    __tablename__ = "display_stalls"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    connection_id: Mapped[int] = mapped_column(ForeignKey("connections.id"), index=True)
+    episode_id: Mapped[int | None] = mapped_column(ForeignKey("episodes.id"), index=True)
+    from_t: Mapped[int] = mapped_column(Integer)  # the last frame before the gap
+    to_t: Mapped[int] = mapped_column(Integer)  # the first frame after it
+    gap_ms: Mapped[float] = mapped_column(Float)
+    lost_ms: Mapped[float] = mapped_column(Float)
+    client_ts: Mapped[float] = mapped_column(Float)  # the browser's clock (epoch ms) when it saw the frame after the gap
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
 class Block(Base):
     __tablename__ = "blocks"
     id: Mapped[int] = mapped_column(primary_key=True)

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ida_study.envs import PAD_POSITIONS
+from ida_study.study.protocol import Display
 
 
 @dataclass(frozen=True)
@@ -26,3 +27,4 @@ class BlockSpec:
     show_interventions: bool = False
     seed: int = 0  # episode i of this block resets the env with seed + i; a restarted (aborted) episode keeps its seed
     countdown_s: float = 1.0
+    display: Display = field(default_factory=Display)  # how the browser draws the frames (the protocol's)

@@ -212,6 +212,7 @@ def current_block(session: Session, participant: Participant) -> BlockSpec | Non
         step_limit=protocol.step_limit,
         show_interventions=protocol.show_interventions,
         countdown_s=protocol.countdown_s,
+        display=protocol.display,
     )
     if p.state == PRACTICE:
         return BlockSpec(

@@ -114,6 +114,19 @@ class InputConfig(_Strict):
     max_latency_ms: float | None = Field(default=None, gt=0, le=10_000)
 
 
+class Display(_Strict):
+    """How the browser draws the server's frames (docs/game.md, "Display"; measured in
+    docs/results/display.md). ``interpolate``: draw a state interpolated between the two server
+    frames around a playout time ``delay_ms`` behind the newest; false: draw the newest frame.
+    The delay smooths motion and rides out network jitter, and adds that much input latency."""
+
+    interpolate: bool = True
+    delay_ms: float = Field(default=40.0, ge=0.0, le=1000.0)
+    # A gap between server frames longer than this (while playing) is a stall: the participant is
+    # told, and the time it lost is stored (table display_stalls).
+    stall_ms: float = Field(default=250.0, ge=50.0, le=10_000.0)
+
+
 class LikertItem(_Strict):
     kind: Literal["likert"] = "likert"
     id: str = Field(pattern=SLUG, max_length=100)
@@ -243,6 +256,7 @@ class Protocol(_Strict):
     completion: Completion = Completion()
     texts: Texts
     input: InputConfig = InputConfig()
+    display: Display = Display()
     questionnaires: Questionnaires = Questionnaires()
 
     @field_validator("version", mode="before")

@@ -35,13 +35,20 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_message, to_pilot_input
+from ida_study.app.game.messages import (
+    BadMessage,
+    InputMessage,
+    StallMessage,
+    parse_client_message,
+    to_pilot_input,
+)
 from ida_study.app.game.session import (
     GameSession,
     Phase,
     close_connection,
     open_block,
     open_connection,
+    record_stall,
 )
 from ida_study.app.game.sim import TickReply, TickRequest
 from ida_study.app.game.writer import GameWriter
@@ -57,6 +64,7 @@ MAX_TOKEN_CHARS = 64
 MAX_BAD_MESSAGES = 200  # per connection; a client past this is broken or hostile: close it
 MAX_MESSAGES_PER_S = 300  # the browser client sends at most one input per animation frame (60-240 Hz)
 OUTBOX_FRAME_LIMIT = 100  # frames queued for a client that does not read are dropped beyond this
+MAX_STALLS = 5000  # stall reports stored per connection (a real one is >= 50 ms of frozen picture)
 
 # Websocket close codes (4000-4999 are the application's own).
 CLOSE_DONE = 1000
@@ -207,6 +215,8 @@ class _Client:
         self.connection_id = connection_id
         self.detached = False
         self.reason = ""
+        self.stalls = 0  # stalls the browser reported on this connection
+        self.lost_ms = 0.0  # the time they cost (frozen picture while the lander flew)
 
 
 class GameHub:
@@ -421,6 +431,7 @@ class GameHub:
                 "steps_per_second": spec.steps_per_second, "step_limit": spec.step_limit,
                 "show_interventions": spec.show_interventions,
             },
+            "display": spec.display.model_dump(),
             "aborted": aborted,
         })
         if completed >= spec.n_episodes:  # every episode saved but the block never closed (a crash)
@@ -516,8 +527,21 @@ class GameHub:
                 continue
             if isinstance(msg, InputMessage):
                 session.set_input(to_pilot_input(msg))
+            elif isinstance(msg, StallMessage):
+                self._record_stall(client, msg)
             else:
                 outbox.send({"type": "pong", "t": msg.t, "server_t": time.time() * 1e3})
+
+    def _record_stall(self, client: _Client, msg: StallMessage) -> None:
+        """Store a stall the browser saw; the time lost is the gap less the steps it covered."""
+        if client.stalls >= MAX_STALLS or msg.to_t <= msg.from_t:
+            return
+        s = client.session
+        lost = max(0.0, msg.gap_ms - (msg.to_t - msg.from_t) * 1e3 * s.period)
+        client.stalls += 1
+        client.lost_ms += lost
+        self.writer.submit(record_stall(s.participant_id, client.connection_id, s.episode, msg.from_t, msg.to_t,
+                                        msg.gap_ms, lost, msg.t))
 
     def _detach(self, client: _Client, reason: str) -> None:
         """Forget a connection: its open episode is stored as aborted, its Connection row closed."""

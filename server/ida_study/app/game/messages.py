@@ -3,6 +3,8 @@
 Client → server (JSON text frames):
     {"type": "input", "seq": int >= 0, "t": client_ms, "main": float, "side": float}
     {"type": "ping", "t": client_ms}
+    {"type": "stall", "t": client_ms, "from_t": int, "to_t": int, "gap_ms": float}
+        (no frame arrived for gap_ms while playing, between frames from_t and to_t; stored)
 Actions are clipped to [-1, 1]; anything else (not JSON, not an object, unknown type, extra or
 missing fields, wrong types, NaN/Infinity, over MAX_MESSAGE_CHARS) is answered with
 {"type": "error", "error": <code>, "detail": <what and where>} and otherwise ignored.
@@ -41,7 +43,17 @@ class PingMessage(_Strict):
     t: FiniteFloat
 
 
-MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage}
+class StallMessage(_Strict):
+    """The browser saw no frame for ``gap_ms`` while playing, between frames ``from_t`` and ``to_t``."""
+
+    type: Literal["stall"]
+    t: FiniteFloat
+    from_t: Annotated[int, Field(ge=0, lt=2**31)]
+    to_t: Annotated[int, Field(ge=0, lt=2**31)]
+    gap_ms: Annotated[float, Field(ge=0, le=3_600_000, allow_inf_nan=False)]
+
+
+MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage, "stall": StallMessage}
 
 
 class BadMessage(ValueError):
@@ -74,7 +86,7 @@ def _clip(v: float) -> float:
     return -1.0 if v < -1.0 else 1.0 if v > 1.0 else float(np.float32(v))
 
 
-def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage:
+def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage | StallMessage:
     """Parse and validate one client frame, or raise BadMessage saying what is wrong."""
     if text is None:
         raise BadMessage("binary_not_supported", "send JSON text frames, not binary frames")

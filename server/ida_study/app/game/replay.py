@@ -28,10 +28,11 @@ class Replay:
     steps_per_second: int
     max_obs_error: float  # largest |re-simulated - stored| over every observation value
     matches: bool
+    info: dict  # what the replay page shows about the episode: id, participant, condition, mode, outcome
 
     def as_dict(self) -> dict:
         return {"episode": self.episode, "frames": self.frames, "steps_per_second": self.steps_per_second,
-                "max_obs_error": self.max_obs_error, "matches": self.matches}
+                "max_obs_error": self.max_obs_error, "matches": self.matches, "info": self.info}
 
 
 class _Collect:
@@ -83,5 +84,8 @@ def replay(session: Session, episode_id: int, tolerance: float = 1e-4) -> Replay
         frame = res.frame
         frame["intervened"] = bool(st.intervened)  # a replay is for the researcher: always shown
         frames.append(frame)
+    info = {"episode_id": ep.id, "participant_id": ep.participant_id, "condition_id": ep.condition_id,
+            "mode": ep.mode, "is_practice": ep.is_practice, "index_in_block": ep.index_in_block,
+            "outcome": ep.outcome, "steps": len(steps), "interventions": sum(bool(st.intervened) for st in steps)}
     return Replay(episode=episode_msg, frames=frames, steps_per_second=steps_per_second,
-                  max_obs_error=error, matches=error <= tolerance)
+                  max_obs_error=error, matches=error <= tolerance, info=info)

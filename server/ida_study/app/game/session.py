@@ -36,7 +36,7 @@ from sqlalchemy.orm import Session
 from ida_study.app.game.messages import PilotInput
 from ida_study.app.game.sim import ResetIn, ResetOut, SimSpec, StepIn, StepOut
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
-from ida_study.app.models import STEP_FIELDS, Block, Connection, Episode
+from ida_study.app.models import STEP_FIELDS, Block, Connection, DisplayStall, Episode
 from ida_study.envs import CHUNK_W, N_CHUNKS, H, W
 from ida_study.study.blockspec import BlockSpec
 
@@ -324,5 +324,17 @@ def close_connection(connection_id: int, reason: str) -> Callable[[Session], Non
         session.execute(
             update(Connection).where(Connection.id == connection_id).values(closed_at=_now(), close_reason=reason)
         )
+
+    return job
+
+
+def record_stall(participant_id: int, connection_id: int, episode: EpisodeHandle | None, from_t: int, to_t: int,
+                 gap_ms: float, lost_ms: float, client_ts: float) -> Callable[[Session], None]:
+    """Job: store a stall the browser reported (its episode's id is known once the episode's row is in)."""
+
+    def job(session: Session) -> None:
+        session.add(DisplayStall(participant_id=participant_id, connection_id=connection_id,
+                                 episode_id=episode.id if episode is not None else None, from_t=from_t, to_t=to_t,
+                                 gap_ms=gap_ms, lost_ms=lost_ms, client_ts=client_ts))
 
     return job

@@ -48,6 +48,8 @@ def game_status(request: Request) -> dict:
             "step": c.session.t,
             "steps_this_connection": c.session.steps_done,
             "dropped_frames": c.outbox.dropped_frames,
+            "stalls": c.stalls,
+            "stall_lost_ms": c.lost_ms,
         }
         for pid, c in sorted(hub.clients.items())
     ]

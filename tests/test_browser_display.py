@@ -1,0 +1,181 @@
+"""The game as a participant sees it, in real Chromium: a crisp canvas that fits the window at the
+screen's pixel ratio and follows resizes, a HUD legible at every size, and the replay page (the
+same renderer) reached from the dashboard, playing and scrubbing, with the assistant's steps marked."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import yaml
+from fastapi.testclient import TestClient
+from game_support import (
+    FixedBlocks,
+    LiveServer,
+    add_participants,
+    run_episode_over,
+    settings_for,
+    spec,
+    test_controller,
+)
+from ida_study.app.config import Settings
+from ida_study.app.main import create_app
+from ida_study.app.models import Episode, Step
+from sqlalchemy import create_engine, select
+from sqlalchemy.orm import Session
+from study_support import DEMO, client_for, enrol, walk
+from test_browser_game import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, _require_chromium
+
+pytestmark = pytest.mark.browser
+
+CANVAS = """() => { const c = document.querySelector('canvas.ida-canvas'); const r = c.getBoundingClientRect();
+  return {bw: c.width, bh: c.height, cw: c.clientWidth, ch: c.clientHeight, top: r.top, bottom: r.bottom,
+          left: r.left, right: r.right, dpr: devicePixelRatio, vw: innerWidth, vh: innerHeight}; }"""
+HUD = """() => [...document.querySelectorAll('.ida-hud-left, .ida-hud-right')].map((e) => {
+  const r = e.getBoundingClientRect();
+  return {text: e.textContent, size: parseFloat(getComputedStyle(e).fontSize), left: r.left, right: r.right,
+          clipped: e.scrollWidth > e.clientWidth + 1}; })"""
+
+
+@pytest.fixture()
+def playwright_chromium():
+    _require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def _wait(page, pred, timeout=15.0, what="the browser"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        page.wait_for_timeout(50)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_canvas_is_crisp_at_device_pixel_ratio_2_and_follows_resizes(tmp_path, playwright_chromium):
+    ARTIFACTS.mkdir(exist_ok=True)
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    blocks = FixedBlocks(spec("pilot", n_episodes=1, steps_per_second=50, step_limit=400, countdown_s=0.2,
+                              label="Assistant B"))
+    app = create_app(settings, controller=test_controller(), blocks=blocks, study=False)
+    with LiveServer(app) as server:
+        ctx = playwright_chromium.new_context(viewport={"width": 1920, "height": 1080}, device_scale_factor=2)
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(f"{server.url}/static/play.html?token={token}")
+        _wait(page, lambda: "episode 1 of 1" in page.locator(".ida-hud-left").inner_text(), what="the HUD")
+        sizes = []
+        for width, height in [(1920, 1080), (1000, 900), (700, 1000), (360, 640), (2400, 900)]:
+            page.set_viewport_size({"width": width, "height": height})
+            _wait(page, lambda w=width: page.evaluate("innerWidth") == w, what="the resize")
+            page.wait_for_timeout(150)  # a resize observer's callback comes with the next frame
+            c = page.evaluate(CANVAS)
+            sizes.append(c["cw"])
+            assert c["dpr"] == 2
+            assert (c["bw"], c["bh"]) == (2 * c["cw"], 2 * c["ch"]), c  # the buffer is twice its CSS size
+            assert abs(c["cw"] / c["ch"] - 1.5) < 0.01, c
+            assert c["bottom"] <= c["vh"] and c["right"] <= c["vw"], f"the canvas does not fit the window: {c}"
+            # it fills the space: as wide as the page allows, or as tall as the window allows
+            assert c["cw"] >= min(c["vw"] - 40, (c["vh"] - 110) * 1.5), f"the canvas leaves space unused: {c}"
+            hud = page.evaluate(HUD)
+            assert [h["text"] for h in hud][0] == "Assistant B · episode 1 of 1"
+            assert hud[1]["text"].endswith(" s left")
+            for h in hud:
+                assert h["size"] >= 14 and not h["clipped"], f"HUD text not legible at {width}x{height}: {h}"
+            assert hud[0]["right"] <= hud[1]["left"], "the HUD's texts overlap"
+            assert page.locator(".ida-hud-bar").is_visible()
+            page.screenshot(path=str(ARTIFACTS / f"display_{width}x{height}_dpr2.png"))
+        assert sizes[0] > 1400 and sizes[3] < 360, f"the canvas did not follow the window: {sizes}"
+        assert not errors, errors
+        ctx.close()
+
+
+def _ida_protocol(tmp_path) -> Settings:
+    doc = yaml.safe_load(DEMO.read_text())
+    doc.update(steps_per_second=240, step_limit=300, countdown_s=0.0, episodes_per_block=1,
+               conditions=[{"id": "ida", "label": "C", "mode": "ida", "gamma": 0.2}], counterbalancing="williams")
+    doc["practice"] = {"episodes": 0}
+    path = tmp_path / "ida.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return Settings(db=f"sqlite:///{tmp_path / 'replay.db'}", protocol=path, admin_token="test-admin")
+
+
+def test_replay_page_plays_scrubs_marks_the_assistant_and_is_linked_from_the_dashboard(tmp_path, playwright_chromium):
+    ARTIFACTS.mkdir(exist_ok=True)
+    settings = _ida_protocol(tmp_path)
+    app = create_app(settings, controller=test_controller(), outcome_s=0.0)
+    with TestClient(app) as client:
+        study = app.state.study
+        token = enrol(client_for(app), study, pid="replay-1")
+        walk(client, study, token, until="block")
+        with client.websocket_connect(f"/ws/game/{token}") as ws:
+            assert ws.receive_json()["type"] == "hello"
+            run_episode_over(ws, main=0.2, side=0.6)
+    with Session(create_engine(settings.db)) as s:
+        ep = s.scalars(select(Episode)).one()
+        intervened = [st.t for st in s.scalars(select(Step).where(Step.episode_id == ep.id).order_by(Step.t))
+                      if st.intervened]
+        participant_id, steps = ep.participant_id, ep.steps
+    assert steps > 60 and ep.mode == "ida"
+    assert intervened, "IDA never executed the copilot's action: nothing to mark"
+
+    app2 = create_app(settings, controller=test_controller())  # the same database, served live
+    with LiveServer(app2) as server:
+        page = playwright_chromium.new_page(viewport={"width": 1200, "height": 900})
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(f"{server.url}/admin/login?token=test-admin")  # the dashboard's login sets the cookie
+        page.goto(f"{server.url}/admin")
+        page.locator(f"#participants a:text('#{participant_id}')").click()
+        link = page.locator("#detail a.replay-link")
+        link.wait_for(timeout=10_000)
+        assert link.get_attribute("href") == f"/static/replay.html?episode={ep.id}"
+        page.goto(server.url + link.get_attribute("href"))
+        page.wait_for_function("window.replayReady === true", timeout=10_000)
+        info = page.locator("#info").inner_text()
+        assert info.startswith("stored steps reproduce the flight."), info
+        assert f"executed at {len(intervened)} of {steps} steps" in info
+        assert page.evaluate("window.replay.data.steps_per_second") == 240  # the protocol's rate: real time
+
+        # the assistant's steps are marked on the timeline: marked pixel columns where it acted
+        marked = page.evaluate("""() => { const c = document.getElementById('marks');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, 1).data; const cols = [];
+            for (let x = 0; x < c.width; x++) if (d[4 * x + 3] > 0) cols.push(x); return [cols.length, c.width]; }""")
+        assert marked[0] > 0, "interventions happened but none is marked"
+        if len(intervened) < steps:
+            assert marked[0] < marked[1], "every step is marked, not only the interventions"
+
+        page.select_option("#speed", "0.25")  # 60 steps/s
+        page.locator("#play").click()
+        page.wait_for_timeout(600)
+        pos = page.evaluate("window.replay.pos")
+        assert page.evaluate("window.replay.playing") and 8 < pos < 60, pos  # ~36 steps in 0.6 s
+        page.locator("#play").click()  # pause
+        paused = page.evaluate("window.replay.pos")
+        page.wait_for_timeout(300)
+        assert page.evaluate("window.replay.pos") == paused and page.locator("#play").inner_text() == "Play"
+
+        page.locator("#scrub").fill("40")
+        assert page.evaluate("window.replay.pos") == 40
+        assert page.locator("#step").inner_text() == f"step 40 of {steps}"
+        page.screenshot(path=str(ARTIFACTS / "replay_step40.png"))
+        lander40 = page.evaluate("window.replay.data.frames[40].lander")
+        page.keyboard.press("ArrowRight")
+        assert page.evaluate("window.replay.pos") == 41
+        assert lander40 != page.evaluate("window.replay.data.frames[41].lander")
+
+        page.select_option("#speed", "0.5")  # 120 steps/s
+        page.locator("#play").click()
+        page.wait_for_timeout(400)
+        page.locator("#play").click()
+        faster = page.evaluate("window.replay.pos") - 41
+        assert 25 < faster < 120, f"at 0.5x, 0.4 s should play ~48 steps, played {faster}"
+        assert not errors, errors

@@ -1,0 +1,26 @@
+"""The browser client's pure modules, unit-tested with Node's own test runner (`node --test
+tests/js/`): run here so that the README's test command covers them."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_node_unit_tests_of_the_web_modules():
+    node = shutil.which("node")
+    if node is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI is set but node is missing: install Debian's nodejs package")
+        pytest.skip("node not installed (apt-get install -y nodejs)")
+    files = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "tests" / "js").glob("*.test.mjs"))
+    assert files, "no tests/js/*.test.mjs found"
+    proc = subprocess.run([node, "--test", *files], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"node --test failed:\n{proc.stdout[-6000:]}\n{proc.stderr[-3000:]}"
+    assert "# fail 0" in proc.stdout and "# pass 0" not in proc.stdout, proc.stdout[-2000:]
