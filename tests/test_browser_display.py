@@ -4,7 +4,9 @@ same renderer) reached from the dashboard, playing and scrubbing, with the assis
 
 from __future__ import annotations
 
+import sys
 import time
+from pathlib import Path
 
 import pytest
 import yaml
@@ -20,7 +22,7 @@ from game_support import (
 )
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import Episode, Step
+from ida_study.app.models import DisplayStall, Episode, Step
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from study_support import DEMO, client_for, enrol, walk
@@ -179,3 +181,86 @@ def test_replay_page_plays_scrubs_marks_the_assistant_and_is_linked_from_the_das
         faster = page.evaluate("window.replay.pos") - 41
         assert 25 < faster < 120, f"at 0.5x, 0.4 s should play ~48 steps, played {faster}"
         assert not errors, errors
+
+
+def _bench():
+    """benchmarks/display.py as a module (the test measures with the benchmark's own code)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "display.py"
+    module_spec = importlib.util.spec_from_file_location("display_benchmark", path)
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules["display_benchmark"] = module  # dataclasses look their module up
+    module_spec.loader.exec_module(module)
+    return module
+
+
+# Frame pacing of the default display (interpolation) on loopback, from docs/results/display.md:
+# 0.0 % of display frames repeated or skipped a physics frame (drawing the newest frame: 28 %).
+# The threshold leaves room for a busy machine (late ticks, a slow compositor), far below 28 %.
+MAX_LOOPBACK_REPEAT_OR_SKIP = 0.08
+
+
+def test_frame_pacing_on_loopback_does_not_regress(tmp_path, playwright_chromium):
+    """The benchmark's loopback run, shortened: one pilot-mode block drawn with the protocol's
+    default display; its share of repeated or skipped display frames stays under the threshold."""
+    bench = _bench()
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    blocks = FixedBlocks(spec("pilot", n_episodes=2, steps_per_second=50, step_limit=250, countdown_s=0.5))
+    assert blocks.spec.display.interpolate, "the default display interpolates (docs/results/display.md)"
+    app = create_app(settings, controller=test_controller(), blocks=blocks, study=False, outcome_s=0.5)
+    with LiveServer(app) as server:
+        r = bench.run_network(playwright_chromium, bench.NETWORKS["loopback"], server.port, token, seed=1,
+                              period_ms=20.0, timeout_s=60)
+    assert r["display_frames"] > 100, r
+    assert r["backwards"] == 0, r
+    share = r["repeat_share"] + r["skip_share"]
+    assert share <= MAX_LOOPBACK_REPEAT_OR_SKIP, (
+        f"{100 * share:.1f} % of display frames repeated or skipped a physics frame on loopback "
+        f"(threshold {100 * MAX_LOOPBACK_REPEAT_OR_SKIP:.0f} %): {r}")
+
+
+def test_a_stalled_connection_is_told_and_the_lost_time_is_stored(tmp_path, playwright_chromium):
+    """The delaying proxy holds the server's frames back: the page says the connection paused, then,
+    after three stalls, that it is too slow to play; every stall is stored with the time it lost."""
+    bench = _bench()
+    settings = settings_for(tmp_path)
+    (pid, token), = add_participants(settings.db, 1)
+    # 20 steps/s: the lander falls in slow motion, so its episode outlasts the three stalls
+    blocks = FixedBlocks(spec("pilot", n_episodes=1, steps_per_second=20, step_limit=600, countdown_s=0.3))
+    app = create_app(settings, controller=test_controller(), blocks=blocks, study=False)
+    with LiveServer(app) as server, bench.DelayProxy(server.port, bench.Network("stalls")) as proxy:
+        page = playwright_chromium.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(f"http://127.0.0.1:{proxy.port}/static/play.html?token={token}&measure=1")
+        status = page.locator(".ida-status")
+        _wait(page, lambda: page.evaluate("window.__idaMeasure.frames.some((f) => f.t >= 3)"), what="frames")
+        proxy.hold(0.5)
+        _wait(page, lambda: "paused for" in status.inner_text(), what="the stall notice")
+        assert "too slow" not in status.inner_text()
+        page.screenshot(path=str(ARTIFACTS / "display_stall_notice.png"))
+        for _ in range(2):
+            page.wait_for_timeout(300)
+            proxy.hold(0.4)
+            page.wait_for_timeout(600)
+        _wait(page, lambda: "too slow to play" in status.inner_text(), what="the too-slow notice")
+        page.screenshot(path=str(ARTIFACTS / "display_too_slow.png"))
+        stalls = page.evaluate("window.__idaMeasure.events.filter((e) => e.type === 'stall')")
+        draws = page.evaluate("window.__idaMeasure.draws")
+        assert not errors, errors
+        assert len(stalls) == 3, stalls
+        assert all(b["pos"] >= a["pos"] for a, b in zip(draws, draws[1:], strict=False) if a["ep"] == b["ep"]), \
+            "the lander was drawn moving backwards after a burst"
+        live = app.state.hub.clients[pid]  # what the dashboard's live game view reports
+        assert live.stalls == 3 and live.lost_ms == pytest.approx(sum(e["lost_ms"] for e in stalls), rel=0.01)
+    with Session(create_engine(settings.db)) as s:
+        rows = s.scalars(select(DisplayStall).order_by(DisplayStall.id)).all()
+        episode_id = s.scalars(select(Episode.id)).first()
+    assert len(rows) == 3
+    for row, seen, held in zip(rows, stalls, [500, 400, 400], strict=True):
+        assert row.participant_id == pid and row.episode_id == episode_id and row.to_t > row.from_t
+        assert row.gap_ms == pytest.approx(seen["gap_ms"])
+        assert row.lost_ms == pytest.approx(row.gap_ms - (row.to_t - row.from_t) * 50.0)
+        assert held - 100 < row.lost_ms < held + 150, (row.lost_ms, held)

@@ -38,8 +38,9 @@ const OUTCOME_TEXT = {
 };
 const RESEND_MS = 250;  // resend an unchanged input this often, so the server's record stays fresh
 const RECONNECT_TRIES = 30;
-// A connection is too slow to play when stalls cost more than this share of the last SLOW_WINDOW_MS.
-const SLOW_WINDOW_MS = 10_000, SLOW_SHARE = 0.05, STALL_NOTICE_MS = 4000;
+// A connection is too slow to play when, within the last SLOW_WINDOW_MS, stalls cost more than
+// SLOW_SHARE of the time or there were SLOW_STALLS of them; a single stall gets a milder notice.
+const SLOW_WINDOW_MS = 10_000, SLOW_SHARE = 0.1, SLOW_STALLS = 3, STALL_NOTICE_MS = 5000;
 
 function wsBase() {
   return (location.protocol === "https:" ? "wss://" : "ws://") + location.host;
@@ -123,7 +124,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   const view = makeView(container, () => drawNow());
   renderer = createRenderer(view.canvas);
   const input = createInput({ mapping });
-  const sender = inputSender(measure ? (seq, at, inp) => measure.inputs.push({ seq, at, ...inp }) : undefined);
+  // measured inputs: when sent, in which episode, and whether the lander was flying (frames 1.. and no outcome)
+  const sender = inputSender(measure ? (seq, at, inp) => measure.inputs.push({ seq, at, main: inp.main, side: inp.side,
+    ep: episodeNo, playing: !!(playout.newest && playout.newest.t >= 1 && !outcome) }) : undefined);
   let playout = createPlayout({ periodMs: 20 });
   view.canvas.focus();
 
@@ -172,9 +175,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   function slowNotice(now) {
     stalls = stalls.filter((s) => s.at > now - SLOW_WINDOW_MS);
     const lost = stalls.reduce((a, s) => a + s.lost, 0);
-    if (lost > SLOW_SHARE * SLOW_WINDOW_MS) {
+    if (lost > SLOW_SHARE * SLOW_WINDOW_MS || stalls.length >= SLOW_STALLS) {
       view.status.textContent = "Your connection is too slow to play this game reliably: the lander kept flying "
-        + `while the picture froze (${(lost / 1000).toFixed(1)} s in the last ${SLOW_WINDOW_MS / 1000} s). `
+        + `while the picture froze (${stalls.length} times, ${(lost / 1000).toFixed(1)} s in the last ${SLOW_WINDOW_MS / 1000} s). `
         + "Please close other downloads or videos, or move closer to your Wi-Fi router.";
       view.status.classList.add("ida-warning");
     } else {
