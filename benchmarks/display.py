@@ -17,8 +17,8 @@ netem). Every chunk of bytes read on one side is written to the other after the 
   after it queue behind it.
 
 A chunk never overtakes the one before it (TCP delivers in order), so jitter bunches frames up
-as it would on a real connection. A keyboard pilot (random, seeded key presses: the main engine
-about half the time, short side burns) flies every episode of the block. Per network and display
+as it would on a real connection. A keyboard pilot (gymnasium's heuristic lander controller turned
+into key presses, with a random slip one time in ten, seeded) flies every episode of the block. Per network and display
 mode the report gives:
 
 - the share of display frames (animation frames while the lander flies) that **repeat** the drawn
@@ -253,22 +253,51 @@ def participants(db: str, modes: list[str]) -> list[str]:
 
 
 # -- one block in Chromium ----------------------------------------------------------------------
+def pilot_keys(obs: list[float] | None) -> set[str]:
+    """Keys a steady pilot holds for observation ``obs``: gymnasium's heuristic lander controller
+    (hover and point towards the pad), as keys: the main engine when the heuristic wants more than
+    half of it, a side engine when it wants more than half of one."""
+    if obs is None:
+        return set()
+    x, y, vx, vy, angle, omega, leg0, leg1, goal = obs
+    angle_target = max(-0.4, min(0.4, (x - goal) * 0.5 + vx * 1.0))
+    hover_target = 0.55 * abs(x - goal)
+    angle_todo = (angle_target - angle) * 0.5 - omega * 1.0
+    hover_todo = (hover_target - y) * 0.5 - vy * 0.5
+    if leg0 or leg1:
+        angle_todo, hover_todo = 0.0, -vy * 0.5
+    keys = set()
+    if hover_todo * 20 - 1 > 0:
+        keys.add("ArrowUp")
+    side = -angle_todo * 20  # the env's side action; +1 pushes right (web/input.js: ArrowRight)
+    if side > 0.5:
+        keys.add("ArrowRight")
+    elif side < -0.5:
+        keys.add("ArrowLeft")
+    return keys
+
+
 def fly(page, seed: int, timeout_s: float) -> None:
-    """A keyboard pilot until the block is done: main engine about half the time, short side burns."""
+    """Fly until the block is done: every 50-150 ms the heuristic pilot's keys from the newest frame
+    (a slip now and then: a random key instead), pressed and released through Playwright's keyboard."""
     rng = random.Random(seed)
     deadline = time.monotonic() + timeout_s
     page.locator("canvas").focus()
+    held: set[str] = set()
     while time.monotonic() < deadline:
         if page.locator("#result").count():
+            for key in held:
+                page.keyboard.up(key)
             return
-        key = rng.choices(["ArrowUp", "ArrowLeft", "ArrowRight", None], weights=[5, 1.5, 1.5, 2])[0]
-        hold = rng.uniform(0.12, 0.4)
-        if key:
-            page.keyboard.down(key)
-        page.wait_for_timeout(int(hold * 1000))  # Playwright delivers the page's events while it waits
-        if key:
+        want = pilot_keys(page.evaluate("window.__idaMeasure.last ? window.__idaMeasure.last.obs : null"))
+        if rng.random() < 0.1:
+            want = {rng.choice(["ArrowUp", "ArrowLeft", "ArrowRight"])}
+        for key in held - want:
             page.keyboard.up(key)
-        page.wait_for_timeout(int(rng.uniform(0.05, 0.25) * 1000))
+        for key in want - held:
+            page.keyboard.down(key)
+        held = want
+        page.wait_for_timeout(int(rng.uniform(50, 150)))  # Playwright delivers the page's events while it waits
     raise RuntimeError(f"the block did not finish within {timeout_s:.0f} s")
 
 
@@ -471,12 +500,14 @@ def main() -> int:
             f"{platform.node()} ({os.cpu_count()} cores, Python {platform.python_version()}, Chromium {chromium_version}, "
             f"headless); the server as `ida-study serve` runs it ({args.workers} inference worker processes), IDA "
             f"blocks of {args.episodes} episodes at {SPS} steps/s (step limit {args.step_limit}), flown by a seeded "
-            "random keyboard pilot. Networks are emulated by the benchmark's delaying TCP proxy (see the "
+            "heuristic keyboard pilot. Networks are emulated by the benchmark's delaying TCP proxy (see the "
             "benchmark's docstring): the delay applies to each direction, so the round trip is twice it.",
             "",
             f"Load average (1, 5, 15 min) before: {', '.join(f'{x:.2f}' for x in load_before)}; after: "
             f"{', '.join(f'{x:.2f}' for x in os.getloadavg())}. Other busy processes (ps lifetime %CPU >= 10): "
-            + ("; ".join(sorted(set(busy_before + busy_after))) or "none") + ".",
+            + ("; ".join(sorted(set(busy_before + busy_after))) or "none") + ". On a shared machine the "
+            "numbers are noisy: a late server tick or a slow compositor frame shows as repeats, and one run is "
+            "one block per row.",
             "",
             table(rows),
             "",

@@ -195,10 +195,11 @@ def _bench():
     return module
 
 
-# Frame pacing of the default display (interpolation) on loopback, from docs/results/display.md:
-# 0.0 % of display frames repeated or skipped a physics frame (drawing the newest frame: 28 %).
-# The threshold leaves room for a busy machine (late ticks, a slow compositor), far below 28 %.
-MAX_LOOPBACK_REPEAT_OR_SKIP = 0.08
+# Frame pacing of the default display (interpolation, 60 ms) on loopback, from docs/results/display.md:
+# 0.5 % of display frames repeated or skipped a physics frame (drawing the newest frame: 26 %; with
+# 80 ms in a run with many late ticks: 10 %). The threshold leaves room for a busy machine (late
+# ticks, a slow compositor) and stays far below the 26 % of drawing the newest frame.
+MAX_LOOPBACK_REPEAT_OR_SKIP = 0.12
 
 
 def test_frame_pacing_on_loopback_does_not_regress(tmp_path, playwright_chromium):

@@ -24,3 +24,17 @@ def test_node_unit_tests_of_the_web_modules():
     proc = subprocess.run([node, "--test", *files], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, f"node --test failed:\n{proc.stdout[-6000:]}\n{proc.stderr[-3000:]}"
     assert "# fail 0" in proc.stdout and "# pass 0" not in proc.stdout, proc.stdout[-2000:]
+
+
+def test_the_clients_display_defaults_are_the_protocols():
+    """web/display.js's fallback (used only if a server sent no display section) mirrors protocol.Display."""
+    import json
+    import re
+
+    from ida_study.study.protocol import Display
+
+    text = (ROOT / "web" / "display.js").read_text()
+    found = re.search(r"DEFAULT_DISPLAY = Object\.freeze\((\{.*?\})\);", text)
+    assert found, "DEFAULT_DISPLAY not found in web/display.js"
+    js = json.loads(re.sub(r"(\w+):", r'"\1":', found.group(1)))
+    assert js == Display().model_dump()

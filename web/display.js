@@ -28,7 +28,8 @@
 
 /** @typedef {{interpolate: boolean, delay_ms: number, stall_ms?: number}} DisplayConfig */
 
-export const DEFAULT_DISPLAY = Object.freeze({ interpolate: true, delay_ms: 40, stall_ms: 250 });
+// The protocol's defaults (study/protocol.py, Display); the server sends its protocol's values in `hello`.
+export const DEFAULT_DISPLAY = Object.freeze({ interpolate: true, delay_ms: 60, stall_ms: 250 });
 
 const WINDOW_MS = 1000;  // the timeline's base is the minimum offset over this much recent arrival time
 const SLEW = 0.1;        // the base moves at most this many ms per ms: playback runs 0.9x..1.1x, unnoticed

@@ -190,7 +190,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
 
   /** @param {any} msg @param {number} now */
   function onFrame(msg, now) {
-    if (measure) measure.frames.push({ at: now, t: msg.t, seq: msg.seq, ep: episodeNo });
+    if (measure) { measure.frames.push({ at: now, t: msg.t, seq: msg.seq, ep: episodeNo }); measure.last = msg; }
     if (!playout.push(msg, now)) return;  // not newer than what we have: never drawn
     const period = 1000 / hello.block.steps_per_second;
     const stallMs = (hello.display && hello.display.stall_ms) || DEFAULT_DISPLAY.stall_ms;

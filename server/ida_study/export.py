@@ -24,6 +24,7 @@ from ida_study.app.models import (
     Answer,
     Block,
     Connection,
+    DisplayStall,
     Episode,
     Link,
     Participant,
@@ -72,6 +73,11 @@ def _queries() -> dict[str, object]:
             Episode.goal_space, Episode.seed, Episode.pad_x, Episode.outcome, Episode.total_return,
             Episode.steps, Episode.interventions, Episode.started_at, Episode.ended_at,
         ).join(Block, Episode.block_id == Block.id).order_by(Episode.id),
+        "display_stalls": select(
+            DisplayStall.id.label("stall_id"), DisplayStall.participant_id, DisplayStall.connection_id,
+            DisplayStall.episode_id, DisplayStall.from_t, DisplayStall.to_t, DisplayStall.gap_ms,
+            DisplayStall.lost_ms, DisplayStall.client_ts, DisplayStall.at,
+        ).order_by(DisplayStall.id),
         "steps": select(
             Step.id.label("step_id"), Step.episode_id, Episode.participant_id,
             *[getattr(Step, c) for c in STEP_COLUMNS],

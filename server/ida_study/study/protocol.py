@@ -121,7 +121,7 @@ class Display(_Strict):
     The delay smooths motion and rides out network jitter, and adds that much input latency."""
 
     interpolate: bool = True
-    delay_ms: float = Field(default=40.0, ge=0.0, le=1000.0)
+    delay_ms: float = Field(default=60.0, ge=0.0, le=1000.0)
     # A gap between server frames longer than this (while playing) is a stall: the participant is
     # told, and the time it lost is stored (table display_stalls).
     stall_ms: float = Field(default=250.0, ge=50.0, le=10_000.0)
