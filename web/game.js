@@ -133,6 +133,8 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   /** @type {WebSocket | null} */
   let ws = null;
   let countdownUntil = 0, finished = false, attempts = 0, raf = 0;
+  /** @type {any} */
+  let doneMsg = null;  // the block_done message: its banner stays up
   let lastArrival = NaN, lastT = -1, episodeNo = -1;
   /** @type {{at: number, lost: number}[]} */
   let stalls = [];
@@ -141,6 +143,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   function overlay() {
     /** @type {{banner?: string, color?: string, sub?: string, flag?: string}} */
     const o = {};
+    if (finished && doneMsg) return { banner: "Round complete", sub: "Thank you" };
     const frame = shown ? shown.frame : null;
     if (frame && frame.intervened) o.flag = "assistant acting";
     const now = performance.now();
@@ -269,8 +272,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
           break;
         case "block_done":
           view.status.textContent = "Done! Saving finished.";
-          if (renderer) renderer.draw(shown ? shown.frame : null, { banner: "Round complete", sub: "Thank you" });
+          doneMsg = msg;
           end(resolve, { completed: msg.completed });
+          drawNow();
           break;
         case "error":
           if (msg.error === "unknown_token" || msg.error === "no_block" || msg.error === "no_controller") {
