@@ -38,3 +38,19 @@ def test_the_clients_display_defaults_are_the_protocols():
     assert found, "DEFAULT_DISPLAY not found in web/display.js"
     js = json.loads(re.sub(r"(\w+):", r'"\1":', found.group(1)))
     assert js == Display().model_dump()
+
+
+def test_the_checked_web_modules_type_check():
+    """The web modules marked `// @ts-check` (JSDoc types for the message shapes) pass TypeScript's
+    checker (Debian's node-typescript), as an editor would show them."""
+    tsc = shutil.which("tsc")
+    if tsc is None:
+        if os.environ.get("CI"):
+            pytest.fail("CI is set but tsc is missing: install Debian's node-typescript package")
+        pytest.skip("tsc not installed (apt-get install -y node-typescript)")
+    files = sorted(p.name for p in (ROOT / "web").glob("*.js") if p.read_text().startswith("// @ts-check"))
+    assert {"display.js", "render.js", "game.js"} <= set(files), files
+    proc = subprocess.run([tsc, "--noEmit", "--allowJs", "--checkJs", "--target", "es2022", "--module", "es2022",
+                           "--moduleResolution", "node", "--lib", "es2022,dom", *files],
+                          cwd=ROOT / "web", capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, f"tsc found type errors:\n{proc.stdout[-6000:]}{proc.stderr[-2000:]}"

@@ -1,3 +1,4 @@
+// @ts-check
 // The participant's game client (plain ES module, no build step).
 //
 // Exports
@@ -111,7 +112,7 @@ function inputSender(onChange) {
 
 /**
  * @param {{container: HTMLElement, wsUrl: string, mapping?: object, onEvent?: (msg: any) => void,
- *          measure?: {frames: object[], draws: object[], inputs: object[]} | null}} opts
+ *          measure?: {frames: object[], draws: object[], inputs: object[], last?: object} | null}} opts
  * @returns {Promise<{completed: number}>}
  */
 export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent = () => {}, measure = null }) {
@@ -325,6 +326,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   });
 }
 
+/**
+ * @param {{container: HTMLElement, wsUrl: string, mapping?: object, onEvent?: (ev: any) => void}} opts
+ */
 export function createInputCheck({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent = () => {} }) {
   container.replaceChildren();
   const box = el("div", "ida-input-check");

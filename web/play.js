@@ -1,3 +1,4 @@
+// @ts-check
 // The standalone game page (play.html): /static/play.html?token=PARTICIPANT_TOKEN runs the
 // participant's current block; &check=1 the input check instead; &measure=1 records every frame's
 // arrival, every drawn position and every changed input in window.__idaMeasure (for
@@ -21,7 +22,7 @@ if (params.get("check")) {
     onEvent: (ev) => { if (ev.type === "complete") say("input check complete"); } });
 } else {
   const measure = params.get("measure") ? { frames: [], draws: [], inputs: [], events: [] } : null;
-  if (measure) window.__idaMeasure = measure;
+  if (measure) Object.assign(window, { __idaMeasure: measure });
   runBlock({ container, wsUrl: gameUrl(token), measure,
     onEvent: (ev) => { if (measure && ev.type !== "frame") measure.events.push({ at: performance.now(), ...ev }); } })
     .then((r) => say(`block done: ${r.completed} episodes`))
