@@ -16,7 +16,7 @@ from game_support import (
     test_controller,
 )
 from ida_study.app.main import create_app
-from ida_study.app.models import Connection, Episode, Step
+from ida_study.app.models import Connection, DisplayStall, Episode, Step
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
@@ -101,6 +101,9 @@ def test_bad_messages_get_errors_and_touch_nothing_else(tmp_path, controller):
         ('{"type": "input", "seq": 1, "t": 0, "main": NaN, "side": 0}', "bad_json"),
         ('{"type": "input", "seq": 1, "t": 0, "main": 1e999, "side": 0}', "bad_field"),
         ('{"type": "input", "seq": 1, "t": Infinity, "main": 1, "side": 0}', "bad_json"),
+        (json.dumps({"type": "stall", "t": 0, "from_t": 3, "to_t": 5, "gap_ms": -1}), "bad_field"),
+        (json.dumps({"type": "stall", "t": 0, "from_t": "3", "to_t": 5, "gap_ms": 300}), "bad_field"),
+        (json.dumps({"type": "stall", "t": 0, "from_t": 3, "gap_ms": 300}), "bad_field"),
         ("[" * 100_000, "too_large"),
         (json.dumps({"type": "input", "seq": 1, "t": 0, "main": 1, "side": 0, "pad": "x" * 5000}), "too_large"),
     ]
@@ -130,6 +133,7 @@ def test_bad_messages_get_errors_and_touch_nothing_else(tmp_path, controller):
     with Session(create_engine(settings.db)) as s:
         steps = s.scalars(select(Step).where(Step.input_seq == 9)).all()
         assert steps and all((st.pilot_main, st.pilot_side) == (1.0, -1.0) for st in steps)
+        assert not s.scalars(select(DisplayStall)).all()  # bad stall reports store nothing
 
 
 @pytest.mark.parametrize("path", ["/ws/game/", "/ws/input-check/"])
