@@ -31,8 +31,12 @@ from test_browser_game import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, _require_chrom
 pytestmark = pytest.mark.browser
 
 CANVAS = """() => { const c = document.querySelector('canvas.ida-canvas'); const r = c.getBoundingClientRect();
+  const box = document.getElementById('game'), s = getComputedStyle(box);
+  const chrome = document.querySelector('.ida-game').getBoundingClientRect().top
+    + document.querySelector('.ida-hud').offsetHeight + document.querySelector('.ida-status').offsetHeight;
   return {bw: c.width, bh: c.height, cw: c.clientWidth, ch: c.clientHeight, top: r.top, bottom: r.bottom,
-          left: r.left, right: r.right, dpr: devicePixelRatio, vw: innerWidth, vh: innerHeight}; }"""
+          left: r.left, right: r.right, dpr: devicePixelRatio, vw: innerWidth, vh: innerHeight, chrome,
+          avail: box.clientWidth - parseFloat(s.paddingLeft) - parseFloat(s.paddingRight)}; }"""
 HUD = """() => [...document.querySelectorAll('.ida-hud-left, .ida-hud-right')].map((e) => {
   const r = e.getBoundingClientRect();
   return {text: e.textContent, size: parseFloat(getComputedStyle(e).fontSize), left: r.left, right: r.right,
@@ -85,8 +89,10 @@ def test_canvas_is_crisp_at_device_pixel_ratio_2_and_follows_resizes(tmp_path, p
             assert (c["bw"], c["bh"]) == (2 * c["cw"], 2 * c["ch"]), c  # the buffer is twice its CSS size
             assert abs(c["cw"] / c["ch"] - 1.5) < 0.01, c
             assert c["bottom"] <= c["vh"] and c["right"] <= c["vw"], f"the canvas does not fit the window: {c}"
-            # it fills the space: as wide as the page allows, or as tall as the window allows
-            assert c["cw"] >= min(c["vw"] - 40, (c["vh"] - 110) * 1.5), f"the canvas leaves space unused: {c}"
+            # it fills the space: as wide as the page allows, or as tall as the window less the HUD and
+            # status lines (and the 16 px margin) allows
+            assert c["chrome"] < 150, f"the HUD and status lines take too much room: {c}"
+            assert c["cw"] >= min(c["avail"], (c["vh"] - c["chrome"] - 16) * 1.5) - 1, f"the canvas leaves space unused: {c}"
             hud = page.evaluate(HUD)
             assert [h["text"] for h in hud][0] == "Assistant B · episode 1 of 1"
             assert hud[1]["text"].endswith(" s left")
