@@ -220,14 +220,17 @@ def serve(db: str, port: int, sps: int, step_limit: int, episodes: int, workers:
 
 
 def display_of(mode: str):
-    """The protocol's display section for a mode name: ``newest`` or ``interp:DELAY_MS``."""
+    """The protocol's display section for a mode name: ``newest``, ``interp:DELAY_MS`` or ``default``
+    (the protocol's default)."""
     from ida_study.study.protocol import Display
 
+    if mode == "default":
+        return Display()
     if mode == "newest":
         return Display(interpolate=False)
     kind, _, delay = mode.partition(":")
     if kind != "interp" or not delay:
-        raise ValueError(f"display mode {mode!r}: use 'newest' or 'interp:DELAY_MS'")
+        raise ValueError(f"display mode {mode!r}: use 'newest', 'interp:DELAY_MS' or 'default'")
     return Display(interpolate=True, delay_ms=float(delay))
 
 
@@ -426,11 +429,54 @@ def _wait_up(base: str, proc: subprocess.Popen) -> None:
     raise RuntimeError("benchmark server did not start")
 
 
+def measure(networks: list[str], modes: list[str], episodes: int, step_limit: int, workers: int = 2,
+            seed: int = 0) -> tuple[list[dict], str]:
+    """One block per network and display mode against a fresh benchmark server (a subprocess);
+    returns a row per block and Chromium's version."""
+    import httpx
+    from playwright.sync_api import sync_playwright
+    from tqdm import tqdm
+
+    runs = [(net, mode) for net in networks for mode in modes]
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="ida-display-") as tmp:
+        db = f"sqlite:///{Path(tmp) / 'display.db'}"
+        tokens = participants(db, [m for _net, m in runs])
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        proc = subprocess.Popen([sys.executable, __file__, "--serve", "--db", db, "--port", str(port),
+                                 "--step-limit", str(step_limit), "--episodes", str(episodes),
+                                 "--workers", str(workers)], env=env)
+        try:
+            base = f"http://127.0.0.1:{port}"
+            _wait_up(base, proc)
+
+            def stats(reset: bool = False) -> dict:
+                return httpx.get(base + "/bench/stats", params={"reset": reset}, timeout=10).json()
+
+            block_s = episodes * (step_limit / SPS + 3)
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+                chromium_version = browser.version
+                bar = tqdm(list(zip(runs, tokens, strict=True)), desc="blocks", unit="block")
+                for (net, mode), token in bar:
+                    bar.set_postfix_str(f"{net} / {mode}")
+                    r = run_network(browser, NETWORKS[net], port, token, seed, 1000 / SPS, 3 * block_s + 60, stats)
+                    rows.append({"network": net, "mode": mode, **r})
+                browser.close()
+        finally:
+            proc.terminate()
+            proc.wait(60)
+    return rows, chromium_version
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--networks", nargs="+", choices=list(NETWORKS), default=list(NETWORKS))
-    ap.add_argument("--modes", nargs="+", default=["newest", "interp:40"],
-                    help="display modes: newest, interp:DELAY_MS (one block per network and mode)")
+    ap.add_argument("--modes", nargs="+", default=["newest", "interp:40", "interp:60", "interp:80"],
+                    help="display modes: newest, interp:DELAY_MS, default (one block per network and mode)")
     ap.add_argument("--episodes", type=int, default=2, help="episodes in each block")
     ap.add_argument("--step-limit", type=int, default=400, help="steps before an episode times out (400 = 8 s)")
     ap.add_argument("--workers", type=int, default=2, help="the server's inference worker processes")
@@ -446,46 +492,11 @@ def main() -> int:
         return 0
     for m in args.modes:
         display_of(m)  # a bad mode stops here, before anything starts
-    import httpx
-    from playwright.sync_api import sync_playwright
-    from tqdm import tqdm
-
-    runs = [(net, mode) for net in args.networks for mode in args.modes]
     load_before = os.getloadavg()
     busy_before = _other_busy_processes()
-    rows = []
     t_start = time.monotonic()
-    with tempfile.TemporaryDirectory(prefix="ida-display-") as tmp:
-        db = f"sqlite:///{Path(tmp) / 'display.db'}"
-        tokens = participants(db, [m for _net, m in runs])
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.Popen([sys.executable, __file__, "--serve", "--db", db, "--port", str(port),
-                                 "--step-limit", str(args.step_limit), "--episodes", str(args.episodes),
-                                 "--workers", str(args.workers)], env=env)
-        try:
-            base = f"http://127.0.0.1:{port}"
-            _wait_up(base, proc)
-
-            def stats(reset: bool = False) -> dict:
-                return httpx.get(base + "/bench/stats", params={"reset": reset}, timeout=10).json()
-
-            block_s = args.episodes * (args.step_limit / SPS + 3)
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-                chromium_version = browser.version
-                bar = tqdm(list(zip(runs, tokens, strict=True)), desc="blocks", unit="block")
-                for (net, mode), token in bar:
-                    bar.set_postfix_str(f"{net} / {mode}")
-                    r = run_network(browser, NETWORKS[net], port, token, args.seed, 1000 / SPS, 3 * block_s + 60,
-                                    stats)
-                    rows.append({"network": net, "mode": mode, **r})
-                browser.close()
-        finally:
-            proc.terminate()
-            proc.wait(60)
+    rows, chromium_version = measure(args.networks, args.modes, args.episodes, args.step_limit, args.workers,
+                                     args.seed)
     elapsed = time.monotonic() - t_start
     print(table(rows))
     if args.json:

@@ -23,6 +23,7 @@ from game_support import (
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
 from ida_study.app.models import DisplayStall, Episode, Step
+from ida_study.study.protocol import Display
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from study_support import DEMO, client_for, enrol, walk
@@ -201,31 +202,32 @@ def _bench():
     return module
 
 
-# Frame pacing of the default display (interpolation, 60 ms) on loopback, from docs/results/display.md:
-# 0.5 % of display frames repeated or skipped a physics frame (drawing the newest frame: 26 %; with
-# 80 ms in a run with many late ticks: 10 %). The threshold leaves room for a busy machine (late
-# ticks, a slow compositor) and stays far below the 26 % of drawing the newest frame.
-MAX_LOOPBACK_REPEAT_OR_SKIP = 0.12
+# Frame pacing on loopback, from docs/results/display.md: drawing the newest frame repeated or
+# skipped a physics frame in 26 % of display frames, the default (interpolation, 60 ms) in 0.5 %.
+# On this shared machine a busy spell makes the server's frames late and both worse, so the test
+# compares the two modes in one run: the default must stay well under half of drawing the newest
+# frame (a regression to no smoothing gives about 1x).
+MAX_SHARE_OF_NEWEST = 0.5
+ALWAYS_OK = 0.03  # below this the default passes whatever the newest-frame run gave
 
 
-def test_frame_pacing_on_loopback_does_not_regress(tmp_path, playwright_chromium):
-    """The benchmark's loopback run, shortened: one pilot-mode block drawn with the protocol's
-    default display; its share of repeated or skipped display frames stays under the threshold."""
+def test_frame_pacing_on_loopback_does_not_regress():
+    """The benchmark's loopback measurement, shortened (one IDA episode per display mode, the server as
+    a subprocess as in the benchmark): the protocol's default display repeats or skips far fewer
+    display frames than drawing the newest frame, and never draws the lander moving backwards."""
+    _require_chromium()
     bench = _bench()
-    settings = settings_for(tmp_path)
-    (_pid, token), = add_participants(settings.db, 1)
-    blocks = FixedBlocks(spec("pilot", n_episodes=2, steps_per_second=50, step_limit=250, countdown_s=0.5))
-    assert blocks.spec.display.interpolate, "the default display interpolates (docs/results/display.md)"
-    app = create_app(settings, controller=test_controller(), blocks=blocks, study=False, outcome_s=0.5)
-    with LiveServer(app) as server:
-        r = bench.run_network(playwright_chromium, bench.NETWORKS["loopback"], server.port, token, seed=1,
-                              period_ms=20.0, timeout_s=60)
-    assert r["display_frames"] > 100, r
-    assert r["backwards"] == 0, r
-    share = r["repeat_share"] + r["skip_share"]
-    assert share <= MAX_LOOPBACK_REPEAT_OR_SKIP, (
-        f"{100 * share:.1f} % of display frames repeated or skipped a physics frame on loopback "
-        f"(threshold {100 * MAX_LOOPBACK_REPEAT_OR_SKIP:.0f} %): {r}")
+    assert Display().interpolate, "the default display interpolates (docs/results/display.md)"
+    rows, _version = bench.measure(["loopback"], ["newest", "default"], episodes=1, step_limit=300, workers=1,
+                                   seed=1)
+    runs = {r["mode"]: r for r in rows}
+    share = {name: r["repeat_share"] + r["skip_share"] for name, r in runs.items()}
+    for r in rows:
+        assert r["display_frames"] > 100 and r["backwards"] == 0, r
+    assert share["newest"] > 0.1, f"drawing the newest frame at 50 steps/s should stutter: {runs['newest']}"
+    assert share["default"] <= max(ALWAYS_OK, MAX_SHARE_OF_NEWEST * share["newest"]), (
+        f"the default display repeated or skipped {100 * share['default']:.1f} % of display frames on loopback, "
+        f"drawing the newest frame {100 * share['newest']:.1f} %: {runs}")
 
 
 def test_a_stalled_connection_is_told_and_the_lost_time_is_stored(tmp_path, playwright_chromium):
