@@ -183,10 +183,10 @@ def test_replay_page_plays_scrubs_marks_the_assistant_and_is_linked_from_the_das
 
         page.select_option("#speed", "0.5")  # 120 steps/s
         page.locator("#play").click()
-        page.wait_for_timeout(400)
-        page.locator("#play").click()
+        page.wait_for_timeout(150)
+        page.evaluate("window.replay.pause()")  # (a click on Play at the end would start over)
         faster = page.evaluate("window.replay.pos") - 41
-        assert 25 < faster < 120, f"at 0.5x, 0.4 s should play ~48 steps, played {faster}"
+        assert 6 < faster < 60, f"at 0.5x, 0.15 s should play ~18 steps, played {faster}"
         assert not errors, errors
 
 
