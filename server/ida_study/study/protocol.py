@@ -129,6 +129,19 @@ class InputConfig(_Strict):
     max_latency_ms: float | None = Field(default=None, gt=0, le=10_000)
 
 
+class Display(_Strict):
+    """How the browser draws the server's frames (docs/game.md, "Display"; measured in
+    docs/results/display.md). ``interpolate``: draw a state interpolated between the two server
+    frames around a playout time ``delay_ms`` behind the newest; false: draw the newest frame.
+    The delay smooths motion and rides out network jitter, and adds that much input latency."""
+
+    interpolate: bool = True
+    delay_ms: float = Field(default=60.0, ge=0.0, le=1000.0)
+    # A gap between server frames longer than this (while playing) is a stall: the participant is
+    # told, and the time it lost is stored (table display_stalls).
+    stall_ms: float = Field(default=250.0, ge=50.0, le=10_000.0)
+
+
 class Questionnaire(_Strict):
     """A questionnaire of a protocol without ``flow:`` (``questionnaires.block`` / ``.final``)."""
 
@@ -191,6 +204,7 @@ class Protocol(_Strict):
     practice: Practice | None = None
     completion: Completion | None = None
     questionnaires: Questionnaires | None = None
+    display: Display = Display()
 
     @field_validator("version", mode="before")
     @classmethod
