@@ -3,3 +3,6 @@
 import torch
 
 torch.set_num_threads(1)
+
+# PostgreSQL fixtures (pg_server, pg_url, db_url: SQLite and PostgreSQL) for the store's tests
+pytest_plugins = ["pg_support"]

@@ -19,6 +19,7 @@ COMMANDS = [
     "ida_study.commands.export",  # ida-study export
     "ida_study.commands.serve",  # ida-study serve
     "ida_study.commands.bots",  # ida-study bots
+    "ida_study.commands.db",  # ida-study db upgrade|current|history
 ]
 
 

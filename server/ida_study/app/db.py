@@ -35,10 +35,16 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
-def init_db(engine: Engine) -> None:
-    from ida_study.app import models  # noqa: F401  (registers the tables)
+def init_db(engine: Engine):
+    """Create or upgrade the database's tables by the shipped migrations (never ``create_all``).
 
-    Base.metadata.create_all(engine)
+    Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or
+    one that is not a study database. See `ida_study.app.migrations.ensure_schema`.
+    """
+    # imported here: the migrations' env imports the models, which import this module (Base)
+    from ida_study.app.migrations import ensure_schema
+
+    return ensure_schema(engine)
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

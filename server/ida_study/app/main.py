@@ -77,7 +77,7 @@ def create_app(
     """
     settings = settings or Settings()
     engine = make_engine(settings.db)
-    init_db(engine)
+    schema = init_db(engine)  # creates or upgrades by the migrations; SchemaError for a newer one
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -99,6 +99,7 @@ def create_app(
     app = FastAPI(title="IDA Study", lifespan=lifespan)
     app.state.settings = settings
     app.state.engine = engine
+    app.state.schema = schema
     if study:
         from ida_study.study.setup import install_study, open_study
 

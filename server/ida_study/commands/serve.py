@@ -58,17 +58,24 @@ def run(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace, settings, sim) -> int:
     import uvicorn
+    from sqlalchemy.engine import make_url
 
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
+    from ida_study.app.migrations import SchemaError
     from ida_study.study.setup import startup_message
 
-    app = create_app(settings, controller=sim)
+    shown = make_url(settings.db).render_as_string(hide_password=True)
+    try:
+        app = create_app(settings, controller=sim)
+    except SchemaError as exc:
+        print(f"ida-study serve: cannot use the database {shown}: {exc}", file=sys.stderr)
+        return 2
     host_for_url = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{host_for_url}:{settings.port}"
     print(startup_message(app.state.study, base), flush=True)
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
-    print(f"database: {settings.db}", flush=True)
+    print(app.state.schema.describe(shown).replace("database ", "database: ", 1), flush=True)
     n = settings.inference_workers
     where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
              else "the server process")
