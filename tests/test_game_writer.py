@@ -1,4 +1,5 @@
-"""The game's writer thread: steps reach the database within a second, in order, on a real SQLite file."""
+"""The game's writer thread: steps reach the database within a second, in order, on a real SQLite
+file and on a real PostgreSQL server (its COPY path)."""
 
 from __future__ import annotations
 
@@ -31,8 +32,8 @@ def _block(url: str):
         return engine, pid, block.id
 
 
-def test_steps_are_flushed_within_a_second_and_before_the_episode_closes(tmp_path):
-    url = f"sqlite:///{tmp_path / 'w.db'}"
+def test_steps_are_flushed_within_a_second_and_before_the_episode_closes(db_url):
+    url = db_url
     engine, pid, block_id = _block(url)
     writer = GameWriter(engine, flush_s=0.5).start()
     reader = create_engine(url)  # another connection, as a crash-surviving reader would see the file
@@ -104,3 +105,43 @@ def test_the_compiled_step_insert_stores_what_cores_insert_stores(tmp_path):
     assert stored["compiled"] == stored["core"]
     assert stored["compiled"][1][:9] == (1, 0.125, 0.25, -0.5, 1, "integer", 1.0, 7, 12.5)
     assert stored["compiled"][0][2] is None and stored["compiled"][0][9] == "real"
+
+
+def test_the_postgresql_copy_stores_what_cores_insert_stores(pg_url):
+    """The writer's COPY (PostgreSQL, psycopg) against Core's insert: the same values, types and
+    NULLs, numpy scalars included, in the caller's transaction (a rollback leaves no rows)."""
+    import numpy as np
+    from ida_study.app.game.writer import _StepInsert
+
+    engine, pid, block_id = _block(pg_url)
+    insert = _StepInsert(engine.dialect)
+    assert insert.copy_sql is not None
+    stored = {}
+    for path in ("copy", "core", "rolled back"):
+        with Session(engine) as s:
+            s.begin()
+            ep = Episode(participant_id=pid, block_id=block_id, index_in_block=0, condition_id=path, mode="ida",
+                         seed=1, pad_x=0.0)
+            s.add(ep)
+            s.flush()
+            rows = [{**_row(0), "episode_id": ep.id},
+                    {**_row(1), "episode_id": ep.id, "copilot_main": np.float32(0.25), "copilot_side": -0.5,
+                     "intervened": np.bool_(True), "advantage": 1.0, "input_seq": np.int64(7), "client_ts": 12.5,
+                     "obs_x": np.float64(0.125)}]
+            if path == "core":
+                s.connection().execute(insert.stmt, rows)
+            else:
+                insert.execute(s.connection(), rows)
+            if path == "rolled back":
+                s.rollback()
+            else:
+                s.commit()
+            eid = ep.id
+        with engine.connect() as c:
+            stored[path] = c.exec_driver_sql(
+                "SELECT t, obs_x, copilot_main, copilot_side, intervened, advantage, input_seq, client_ts "
+                f"FROM steps WHERE episode_id = {eid} ORDER BY t").fetchall()
+    assert stored["copy"] == stored["core"]
+    assert stored["copy"][1] == (1, 0.125, 0.25, -0.5, True, 1.0, 7, 12.5)
+    assert stored["copy"][0][2] is None and stored["rolled back"] == []
+    engine.dispose()

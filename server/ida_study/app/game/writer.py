@@ -163,15 +163,23 @@ class _StepInsert:
 
     Core's ``execute(insert(Step), rows)`` compiles parameters per row: at 2,500 rows a second (50
     live sessions) that is most of the writer's time, on a thread that shares the interpreter lock
-    with the tick loop. For dialects with positional parameters (SQLite's ``?``) the statement is
-    compiled once here and each row becomes a tuple, with the columns' own bind processors (for
-    SQLite only the Boolean's) applied; other dialects take Core's path.
+    with the tick loop. On PostgreSQL with psycopg 3 the rows go through ``COPY steps (...) FROM
+    STDIN`` in binary format, in the session's transaction (one round trip per flush; measured in
+    benchmarks/store_writer.py). For other dialects with positional parameters (SQLite's ``?``)
+    the statement is compiled once here and each row becomes a tuple, with the columns' own bind
+    processors (for SQLite only the Boolean's) applied; any other dialect takes Core's path.
     """
 
     def __init__(self, dialect) -> None:
         self.stmt = insert(Step.__table__)
         self.sql: str | None = None
         columns = ["episode_id", *STEP_FIELDS]
+        self.copy_sql: str | None = None
+        if dialect.name == "postgresql" and dialect.driver == "psycopg":
+            self.copy_sql = f"COPY {Step.__tablename__} ({', '.join(columns)}) FROM STDIN (FORMAT BINARY)"
+            self.getter = operator.itemgetter(*columns)
+            self.copy_types = [_PG_TYPES[type(Step.__table__.c[name].type).__name__] for name in columns]
+            return
         compiled = self.stmt.compile(dialect=dialect, column_keys=columns)
         if dialect.positional and compiled.positiontup and set(compiled.positiontup) == set(columns):
             order = list(compiled.positiontup)
@@ -181,6 +189,9 @@ class _StepInsert:
                           if (proc := Step.__table__.c[name].type.bind_processor(dialect)) is not None]
 
     def execute(self, conn, rows: list[dict]) -> None:
+        if self.copy_sql is not None:
+            self._copy(conn, rows)
+            return
         if self.sql is None:
             conn.execute(self.stmt, rows)
             return
@@ -196,3 +207,20 @@ class _StepInsert:
         else:
             params = [getter(row) for row in rows]
         conn.exec_driver_sql(self.sql, params)
+
+    def _copy(self, conn, rows: list[dict]) -> None:
+        getter = self.getter
+        # the psycopg connection under SQLAlchemy's, inside the session's transaction
+        with conn.connection.driver_connection.cursor() as cur, cur.copy(self.copy_sql) as copy:
+            copy.set_types(self.copy_types)
+            for row in rows:
+                copy.write_row([_plain(v) for v in getter(row)])
+
+
+# PostgreSQL type of each Step column type, for COPY's binary format.
+_PG_TYPES = {"Integer": "int4", "Float": "float8", "Boolean": "bool"}
+
+
+def _plain(v):
+    """A Python scalar for COPY (the simulator may hand numpy scalars)."""
+    return v.item() if hasattr(v, "item") else v
