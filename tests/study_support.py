@@ -62,9 +62,10 @@ def fast_paper(tmp_path: Path) -> Path:
     return edit_protocol(tmp_path, PAPER, no_waits, "paper.yaml")
 
 
-def make_app(tmp_path: Path, protocol: Path = DEMO, **settings) -> tuple[FastAPI, StudyContext]:
-    """The study routes on a real SQLite file (no game: tests that need it use create_app)."""
-    s = Settings(db=f"sqlite:///{tmp_path / 'study.db'}", protocol=protocol, admin_token=ADMIN, **settings)
+def make_app(tmp_path: Path, protocol: Path = DEMO, db: str | None = None, **settings) -> tuple[FastAPI, StudyContext]:
+    """The study routes on a real SQLite file, or the database ``db`` (a URL, e.g. the ``db_url``
+    fixture's; no game: tests that need it use create_app)."""
+    s = Settings(db=db or f"sqlite:///{tmp_path / 'study.db'}", protocol=protocol, admin_token=ADMIN, **settings)
     engine = make_engine(s.db)
     study = open_study(s, engine)
     app = FastAPI()

@@ -27,8 +27,8 @@ def test_least_filled_picks_smallest_then_lowest_index() -> None:
 
 
 @pytest.fixture
-def db(tmp_path: Path):
-    engine = make_engine(f"sqlite:///{tmp_path / 'assign.db'}")
+def db(db_url: str):
+    engine = make_engine(db_url)
     init_db(engine)
     protocol, text, digest = load_protocol(PAPER)
     factory = session_factory(engine)

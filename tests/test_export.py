@@ -39,8 +39,18 @@ def test_documented_columns_match_the_export() -> None:
 
 @pytest.fixture
 def study_db(tmp_path: Path):
-    """A real study: three participants through the API (one declined, one mid-study), with steps."""
-    app, study = make_app(tmp_path)
+    """A real study on SQLite: three participants through the API (one declined, one mid-study), with steps."""
+    return _study(tmp_path), tmp_path / "study.db"
+
+
+@pytest.fixture
+def any_study_db(tmp_path: Path, db_url: str):
+    """The same study on SQLite and on PostgreSQL: (study, database URL)."""
+    return _study(tmp_path, db_url), db_url
+
+
+def _study(tmp_path: Path, db: str | None = None):
+    app, study = make_app(tmp_path, db=db)
     client = client_for(app)
     walk(client, study, enrol(client, study, "DONE"))
     walk(client, study, enrol(client, study, "MID"), until="questionnaire")
@@ -54,7 +64,7 @@ def study_db(tmp_path: Path):
             row.update(episode_id=ep.id, t=t, intervened=t % 2 == 0, input_seq=t, copilot_main=None if t == 0 else 0.5)
             rows.append(row)
         session.execute(insert(Step), rows)
-    return study, tmp_path / "study.db"
+    return study
 
 
 def _raw(db: Path, sql: str) -> list[tuple]:
@@ -102,8 +112,8 @@ def test_tables_match_the_database(study_db) -> None:
     assert pv["snapshot"].iloc[0] == (ROOT / "study_protocols" / "demo.yaml").read_text()
 
 
-def test_csv_files_round_trip(study_db, tmp_path: Path) -> None:
-    study, _db = study_db
+def test_csv_files_round_trip(any_study_db, tmp_path: Path) -> None:
+    study, _db = any_study_db
     out = tmp_path / "export"
     files = write_export(study.engine, out, step_chunk=2)  # several chunks for the 5 steps
     tables = export_tables(study.engine)
@@ -121,12 +131,12 @@ def test_csv_files_round_trip(study_db, tmp_path: Path) -> None:
     assert "steps.csv" in zipfile.ZipFile(z).namelist()
 
 
-def test_cli_export(study_db, tmp_path: Path, capsys) -> None:
-    _study, db = study_db
+def test_cli_export(any_study_db, tmp_path: Path, capsys) -> None:
+    _study, db = any_study_db
     out = tmp_path / "cli-out"
-    assert cli(["export", "--db", f"sqlite:///{db}", "--out", str(out)]) == 0
+    assert cli(["export", "--db", db, "--out", str(out)]) == 0
     assert (out / "answers.csv").exists() and "wrote" in capsys.readouterr().out
-    assert cli(["export", "--db", f"sqlite:///{db}", "--out", str(tmp_path / "e.zip"), "--zip"]) == 0
+    assert cli(["export", "--db", db, "--out", str(tmp_path / "e.zip"), "--zip"]) == 0
     assert zipfile.is_zipfile(tmp_path / "e.zip")
 
 

@@ -44,8 +44,8 @@ def transitions(study, token: str) -> list[Transition]:
         return list(session.scalars(select(Transition).where(Transition.participant_id == pid).order_by(Transition.id)))
 
 
-def test_full_journey_records_every_transition(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path)
+def test_full_journey_records_every_transition(tmp_path: Path, db_url: str) -> None:
+    app, study = make_app(tmp_path, db=db_url)
     client = client_for(app)
     token = enrol(client, study, "P1")
     view = walk(client, study, token)
@@ -69,8 +69,8 @@ def test_full_journey_records_every_transition(tmp_path: Path) -> None:
     assert p.status == "completed" and p.completed_at is not None and p.completion_code == "DEMO-DONE"
 
 
-def test_reload_at_every_state_lands_on_the_same_state(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path)
+def test_reload_at_every_state_lands_on_the_same_state(tmp_path: Path, db_url: str) -> None:
+    app, study = make_app(tmp_path, db=db_url)
     client = client_for(app)
     token = enrol(client, study, "P-reload")
     seen = []
@@ -128,8 +128,8 @@ def test_out_of_date_requests_change_nothing(tmp_path: Path) -> None:
         assert session.scalar(select(func.count()).select_from(Answer)) == len(view["questionnaire"]["items"])
 
 
-def test_declining_consent_keeps_only_the_refusal(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path)
+def test_declining_consent_keeps_only_the_refusal(tmp_path: Path, db_url: str) -> None:
+    app, study = make_app(tmp_path, db=db_url)
     client = client_for(app)
     token = enrol(client, study, "PROLIFIC-123")
     assert participant(study, token).external_id == "PROLIFIC-123"
@@ -233,7 +233,7 @@ def test_shuffled_order_differs_between_participants_and_blocks(tmp_path: Path) 
     assert len(orders) > 1  # shuffle: true shuffles per participant (11! orders)
 
 
-def test_final_ranking_and_completion_code_only_after_the_last_write(tmp_path: Path) -> None:
+def test_final_ranking_and_completion_code_only_after_the_last_write(tmp_path: Path, db_url: str) -> None:
     app, study = make_app(tmp_path, protocol=fast_paper(tmp_path))
     client = client_for(app)
     token = enrol(client, study, "P5")
@@ -416,10 +416,10 @@ def test_required_participant_id(tmp_path: Path) -> None:
         assert session.scalar(select(func.count()).select_from(Participant)) == 0
 
 
-def test_single_use_link(tmp_path: Path) -> None:
+def test_single_use_link(tmp_path: Path, db_url: str) -> None:
     from ida_study.study.links import create_single_links
 
-    app, study = make_app(tmp_path)
+    app, study = make_app(tmp_path, db=db_url)
     with study.sessions() as session, session.begin():
         link = create_single_links(session, study.current_version(session), 1, "lab")[0]
         token = link.token
@@ -432,9 +432,9 @@ def test_single_use_link(tmp_path: Path) -> None:
         assert session.scalar(select(func.count()).select_from(Participant)) == 1
 
 
-def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> None:
+def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path, db_url: str) -> None:
     path = edit_protocol(tmp_path, DEMO, lambda d: None, name="live.yaml")
-    app1, study1 = make_app(tmp_path, protocol=path)
+    app1, study1 = make_app(tmp_path, protocol=path, db=db_url)
     c1 = client_for(app1)
     early = enrol(c1, study1, "EARLY")
     walk(c1, study1, early, until="block")
@@ -444,7 +444,7 @@ def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> No
     data["version"] = "1.1"
     data["flow"].insert(1, {"kind": "text", "id": "welcome", "text": "Welcome!"})  # one page more
     path.write_text(yaml.safe_dump(data, sort_keys=False))
-    app2, study2 = make_app(tmp_path, protocol=path)
+    app2, study2 = make_app(tmp_path, protocol=path, db=db_url)
     assert study2.protocol_version_id != study1.protocol_version_id
     c2 = client_for(app2)
     late = enrol(c2, study2, "LATE")
@@ -457,7 +457,7 @@ def test_participant_keeps_the_version_they_enrolled_under(tmp_path: Path) -> No
     assert participant(study2, early).protocol_version_id == study1.protocol_version_id
     assert participant(study2, late).protocol_version_id == study2.protocol_version_id
     # The same bytes again make no new version.
-    _app3, study3 = make_app(tmp_path, protocol=path)
+    _app3, study3 = make_app(tmp_path, protocol=path, db=db_url)
     assert study3.protocol_version_id == study2.protocol_version_id
     with study3.sessions() as session:
         versions = list(session.scalars(select(ProtocolVersion).order_by(ProtocolVersion.id)))
@@ -479,10 +479,10 @@ def test_link_of_another_study_takes_no_newcomers(tmp_path: Path) -> None:
     assert r.status_code == 303 and r.headers["location"].endswith(first)
 
 
-def test_simultaneous_double_submit_moves_once(tmp_path: Path) -> None:
+def test_simultaneous_double_submit_moves_once(tmp_path: Path, db_url: str) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    app, study = make_app(tmp_path)
+    app, study = make_app(tmp_path, db=db_url)
     client = client_for(app)
     token = enrol(client, study, "DOUBLE")
     walk(client, study, token, until="text")
@@ -546,8 +546,8 @@ def test_participant_routes_document_their_bodies_and_errors(tmp_path: Path) -> 
         assert op["responses"]["409"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorOut")
 
 
-def test_drafts_come_back_with_the_page_until_it_is_submitted(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path)
+def test_drafts_come_back_with_the_page_until_it_is_submitted(tmp_path: Path, db_url: str) -> None:
+    app, study = make_app(tmp_path, db=db_url)
     client = client_for(app)
     token = enrol(client, study, "DRAFT")
     view = walk(client, study, token, until="questionnaire")
