@@ -47,6 +47,21 @@ def init_db(engine: Engine):
     return ensure_schema(engine)
 
 
+def begin_write(session: Session) -> None:
+    """Make the session's transaction a writer from here on, before it reads what it will change.
+
+    For read-then-write work across processes (assignment, single-use links, a participant's
+    step). SQLite: ``BEGIN IMMEDIATE`` takes the database's write lock now (others wait, up to
+    busy_timeout), so nothing read below can change before this transaction commits; pysqlite
+    opens no transaction for reads, so this is the transaction's first statement unless it has
+    written already (then it holds the lock anyway). PostgreSQL: nothing here; the reads that
+    matter take row locks (``select(...).with_for_update()``, which SQLite's compiler omits).
+    """
+    conn = session.connection()
+    if conn.dialect.name == "sqlite" and not conn.connection.driver_connection.in_transaction:
+        conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
 

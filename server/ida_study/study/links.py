@@ -14,6 +14,7 @@ from datetime import UTC, datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from ida_study.app.db import begin_write
 from ida_study.app.models import Link, Participant, ProtocolVersion
 from ida_study.study import journey
 from ida_study.study.assignment import assign
@@ -83,7 +84,17 @@ def enrol(
 
     Raises JourneyError(BAD_LINK) when the protocol requires a recruiting-site id and none was given,
     and JourneyError(NOT_RUNNING) for a newcomer on a link of a study this server no longer runs.
+
+    Race-free across processes (several servers on one database): the transaction takes the write
+    lock first (SQLite) or locks the study's protocol-version rows (PostgreSQL), so enrolments of a
+    study run one at a time from the look-up of an existing participant to the insert, and each
+    sees the assignments before it. Commit soon after.
     """
+    begin_write(session)
+    own = session.get(ProtocolVersion, link.protocol_version_id)
+    assert own is not None
+    session.execute(select(ProtocolVersion.id).where(ProtocolVersion.name == own.name)
+                    .order_by(ProtocolVersion.id).with_for_update())
     if link.kind == "single":
         existing = session.scalars(
             select(Participant).where(Participant.link_id == link.id).order_by(Participant.id).limit(1)
@@ -93,8 +104,6 @@ def enrol(
     external_id = (external_id or "").strip() or None
     if external_id is not None and len(external_id) > 200:
         raise journey.JourneyError(journey.ErrorKind.BAD_LINK, "the participant id in the link is longer than 200 characters")
-    own = session.get(ProtocolVersion, link.protocol_version_id)
-    assert own is not None
     if link.kind == "open" and external_id is not None:
         stmt = (
             select(Participant)

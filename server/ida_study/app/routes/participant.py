@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from ida_study.app.db import begin_write
 from ida_study.app.models import Link, Participant
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.study import journey
@@ -80,8 +81,14 @@ def _api_error(status: int, message: str, detail: dict | None = None) -> JSONRes
     return JSONResponse({"error": message, **(detail or {})}, status_code=status)
 
 
-def _participant(session: Session, token: str) -> Participant | None:
-    return session.scalars(select(Participant).where(Participant.token == token)).first()
+def _participant(session: Session, token: str, lock: bool = False) -> Participant | None:
+    """The participant with ``token``; ``lock``: for changing them, locked against other servers'
+    requests on one database (app.db.begin_write; a row lock on PostgreSQL)."""
+    stmt = select(Participant).where(Participant.token == token)
+    if lock:
+        begin_write(session)
+        stmt = stmt.with_for_update()
+    return session.scalars(stmt).first()
 
 
 @router.get("/s/{link_token}", include_in_schema=False)
@@ -136,7 +143,7 @@ def _with_participant(request: Request, token: str, action) -> JSONResponse:
     if len(token) > 100:
         return _api_error(404, "no participant with this token")
     with study.participant_lock(token), study.sessions() as session:
-        p = _participant(session, token)
+        p = _participant(session, token, lock=True)
         if p is None:
             return _api_error(404, f"no participant with token {token!r}")
         journey.resume(session, p)
