@@ -17,6 +17,7 @@ import shutil
 import socket
 import subprocess
 import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,47 +55,56 @@ def _as_owner(cmd: list[str], owner: str | None) -> list[str]:
     return ["runuser", "-u", owner, "--", *cmd] if owner else cmd
 
 
-@pytest.fixture(scope="session")
-def pg_server():
+@contextmanager
+def private_cluster():
+    """Start a private PostgreSQL cluster (initdb in a temp folder, a free loopback port); yields a
+    `PgServer`, stops and removes it after. RuntimeError when the binaries are missing."""
     bindir = _pg_bindir()
     if bindir is None:
-        if os.environ.get("CI"):
-            pytest.fail("PostgreSQL's binaries (/usr/lib/postgresql/*/bin) are missing; .ci/run installs them")
-        pytest.skip("PostgreSQL is not installed (apt-get install postgresql)")
+        raise RuntimeError("PostgreSQL's binaries (/usr/lib/postgresql/*/bin) are missing: apt-get install postgresql")
     root = Path(tempfile.mkdtemp(prefix="ida-pg-"))
-    owner = "nobody" if os.geteuid() == 0 else None
-    data, sock = root / "data", root / "sock"
-    sock.mkdir()
+    owner = "nobody" if os.geteuid() == 0 else None  # initdb refuses root
+    data, sock, log = root / "data", root / "sock", root / "server.log"
+    for d in (data, sock):
+        d.mkdir()
+    log.touch()
     if owner:
         import pwd
 
         ent = pwd.getpwnam(owner)
         os.chmod(root, 0o755)
-        os.chown(sock, ent.pw_uid, ent.pw_gid)
-        data.mkdir()
-        os.chown(data, ent.pw_uid, ent.pw_gid)
+        for path in (data, sock, log):
+            os.chown(path, ent.pw_uid, ent.pw_gid)
+    os.chmod(data, 0o700)
     server = PgServer(bindir=bindir, root=root, port=_free_port())
     env = {**os.environ, "LC_ALL": "C.UTF-8", "TZ": "UTC"}
-    subprocess.run(_as_owner([str(bindir / "initdb"), "-D", str(data), "-U", server.user, "--auth=trust",
-                              "-E", "UTF8", "--no-sync"], owner),
-                   check=True, capture_output=True, env=env, cwd=root)
-    log = root / "server.log"
-    if owner:
-        log.touch()
-        os.chown(log, ent.pw_uid, ent.pw_gid)
-    opts = (f"-p {server.port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off "
-            "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
-    start = subprocess.run(_as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-l", str(log), "-o", opts,
-                                      "-w", "-t", "60", "start"], owner),
-                           capture_output=True, text=True, env=env, cwd=root)
-    if start.returncode != 0:
-        raise RuntimeError(f"PostgreSQL did not start: {start.stdout}{start.stderr}\n{log.read_text()}")
     try:
+        subprocess.run(_as_owner([str(bindir / "initdb"), "-D", str(data), "-U", server.user, "--auth=trust",
+                                  "-E", "UTF8", "--no-sync"], owner),
+                       check=True, capture_output=True, env=env, cwd=root)
+        # durability off: a test cluster is thrown away (the benchmark says so in its results)
+        opts = (f"-p {server.port} -k {sock} -c listen_addresses=127.0.0.1 -c fsync=off "
+                "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
+        start = subprocess.run(_as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-l", str(log), "-o", opts,
+                                          "-w", "-t", "60", "start"], owner),
+                               capture_output=True, text=True, env=env, cwd=root)
+        if start.returncode != 0:
+            raise RuntimeError(f"PostgreSQL did not start: {start.stdout}{start.stderr}\n{log.read_text()}")
         yield server
     finally:
         subprocess.run(_as_owner([str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "-w", "stop"], owner),
                        capture_output=True, env=env, cwd=root)
         shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    if _pg_bindir() is None:
+        if os.environ.get("CI"):
+            pytest.fail("PostgreSQL's binaries (/usr/lib/postgresql/*/bin) are missing; .ci/run installs them")
+        pytest.skip("PostgreSQL is not installed (apt-get install postgresql)")
+    with private_cluster() as server:
+        yield server
 
 
 @pytest.fixture
