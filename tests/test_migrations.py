@@ -170,3 +170,15 @@ def test_a_database_of_something_else_is_refused(tmp_path):
     with pytest.raises(m.SchemaError, match="match no schema"):
         init_db(engine)
     engine.dispose()
+
+
+def test_read_only_commands_ask_for_an_upgrade_first(tmp_path, capsys):
+    db = tmp_path / "old.db"
+    shutil.copy(FIXTURE, db)
+    assert main(["export", "--db", f"sqlite:///{db}", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "older than this software's" in err and "ida-study db upgrade --db" in err
+    assert not (tmp_path / "out").exists()
+    assert main(["db", "upgrade", "--db", f"sqlite:///{db}"]) == 0
+    assert main(["export", "--db", f"sqlite:///{db}", "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "page_visits.csv").exists()

@@ -1,13 +1,20 @@
-"""Database engine and sessions (SQLAlchemy 2). SQLite runs in WAL mode with foreign keys on."""
+"""Database engine and sessions (SQLAlchemy 2). SQLite runs in WAL mode with foreign keys on.
+
+The tables are made and upgraded by the migrations (`init_db`; docs/database.md), never by
+``create_all``; `begin_write` makes a read-then-write transaction safe across processes."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+
+if TYPE_CHECKING:
+    from ida_study.app.migrations import SchemaChange
 
 
 class Base(DeclarativeBase):
@@ -35,7 +42,7 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
-def init_db(engine: Engine):
+def init_db(engine: Engine) -> SchemaChange:
     """Create or upgrade the database's tables by the shipped migrations (never ``create_all``).
 
     Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or

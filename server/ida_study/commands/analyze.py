@@ -104,4 +104,10 @@ def _engine(url: str):
     need = {"participants", "episodes", "blocks", "answers", "steps", "protocol_versions"}
     if not need <= tables:
         raise AnalysisError(f"--db {url}: not a study database (missing tables {', '.join(sorted(need - tables))})")
+    from ida_study.app.migrations import SchemaError, require_current
+
+    try:
+        require_current(engine)
+    except SchemaError as exc:
+        raise AnalysisError(f"--db {url}: {exc}") from None
     return engine

@@ -47,6 +47,13 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"export: {args.db} is not an IDA Study database (no table {', '.join(sorted(missing))})", file=sys.stderr)
         return 2
+    from ida_study.app.migrations import SchemaError, require_current
+
+    try:
+        require_current(engine)
+    except SchemaError as exc:
+        print(f"export: {exc}", file=sys.stderr)
+        return 2
     if args.zip:
         path = export_zip(engine, args.out)
         print(f"wrote {path}")

@@ -16,6 +16,7 @@ import sqlite3
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from functools import lru_cache
 from pathlib import Path
 
 from alembic import command
@@ -49,7 +50,9 @@ def alembic_config(connection: Connection | None = None) -> Config:
     return cfg
 
 
+@lru_cache(maxsize=1)
 def script_directory() -> ScriptDirectory:
+    """The shipped migrations (read once per process: they do not change while it runs)."""
     return ScriptDirectory.from_config(alembic_config())
 
 
@@ -127,6 +130,19 @@ def _unstamped_revision(conn: Connection) -> str:
     rev, diff = closest
     raise SchemaError(f"the database has tables but no {VERSION_TABLE} table, and they match no schema this "
                       f"software knows (compared with revision {rev}: {diff}). Is it a study database?")
+
+
+def require_current(engine: Engine, url: str | None = None) -> None:
+    """For commands that only read a study database (export, analyze): SchemaError unless its
+    schema is the newest, saying what to run (they never upgrade it themselves)."""
+    shown = url or engine.url.render_as_string(hide_password=True)
+    with engine.connect() as conn:
+        rev = current_revision(conn)
+    check_revision(rev)
+    if rev != head_revision():
+        was = f"revision {rev}" if rev else "a schema from before migrations (release 0.1.0 or older)"
+        raise SchemaError(f"{shown} has {was}, older than this software's {head_revision()}: run "
+                          f"`ida-study db upgrade --db {shown}` first (a SQLite file is copied before)")
 
 
 @dataclass
