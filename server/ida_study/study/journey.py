@@ -318,6 +318,8 @@ def episodes_done(session: Session, p: Participant, kind: str, index: int) -> tu
 def finish_block(session: Session, participant: Participant) -> None:
     """The game saved the block's last episode: close the block's row and go to the next page."""
     p = participant
+    # re-read under a row lock (PostgreSQL): another server may be changing this participant
+    session.refresh(p, with_for_update=True)
     step = _require(p, None, PRACTICE, BLOCK)
     kind, index = ("practice", step.practice_index) if step.state == PRACTICE else ("test", step.block_index)
     row = _block_row(session, p, kind, index)
