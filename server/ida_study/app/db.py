@@ -1,13 +1,20 @@
-"""Database engine and sessions (SQLAlchemy 2). SQLite runs in WAL mode with foreign keys on."""
+"""Database engine and sessions (SQLAlchemy 2). SQLite runs in WAL mode with foreign keys on.
+
+The tables are made and upgraded by the migrations (`init_db`; docs/database.md), never by
+``create_all``; `begin_write` makes a read-then-write transaction safe across processes."""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import TYPE_CHECKING
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+
+if TYPE_CHECKING:
+    from ida_study.app.migrations import SchemaChange
 
 
 class Base(DeclarativeBase):
@@ -35,10 +42,31 @@ def make_engine(url: str) -> Engine:
     return engine
 
 
-def init_db(engine: Engine) -> None:
-    from ida_study.app import models  # noqa: F401  (registers the tables)
+def init_db(engine: Engine) -> SchemaChange:
+    """Create or upgrade the database's tables by the shipped migrations (never ``create_all``).
 
-    Base.metadata.create_all(engine)
+    Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or
+    one that is not a study database. See `ida_study.app.migrations.ensure_schema`.
+    """
+    # imported here: the migrations' env imports the models, which import this module (Base)
+    from ida_study.app.migrations import ensure_schema
+
+    return ensure_schema(engine)
+
+
+def begin_write(session: Session) -> None:
+    """Make the session's transaction a writer from here on, before it reads what it will change.
+
+    For read-then-write work across processes (assignment, single-use links, a participant's
+    step). SQLite: ``BEGIN IMMEDIATE`` takes the database's write lock now (others wait, up to
+    busy_timeout), so nothing read below can change before this transaction commits; pysqlite
+    opens no transaction for reads, so this is the transaction's first statement unless it has
+    written already (then it holds the lock anyway). PostgreSQL: nothing here; the reads that
+    matter take row locks (``select(...).with_for_update()``, which SQLite's compiler omits).
+    """
+    conn = session.connection()
+    if conn.dialect.name == "sqlite" and not conn.connection.driver_connection.in_transaction:
+        conn.exec_driver_sql("BEGIN IMMEDIATE")
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
