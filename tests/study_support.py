@@ -141,12 +141,24 @@ def answers_for(view: dict, value: int = 5, **overrides) -> dict:
 
 
 INPUT_DETAIL = {"device": "keyboard", "passed": ["left", "right", "main"]}
+# What a desktop browser reports to the device gate (a 1280x720 window, a mouse, no touch screen).
+DESKTOP = {"width": 1280, "height": 720, "screen_width": 1920, "screen_height": 1080, "max_touch_points": 0,
+           "fine_pointer": True, "hover": True, "mobile": False, "user_agent": "Mozilla/5.0 (X11; Linux x86_64)"}
+
+
+def pass_gate(client: TestClient, token: str) -> dict:
+    """Pass the device gate as a desktop browser; returns the new view."""
+    r = client.post(f"/api/p/{token}/device", json=DESKTOP)
+    assert r.status_code == 200 and r.json()["device_ok"], r.text
+    return r.json()["view"]
 
 
 def step(client: TestClient, study: StudyContext, token: str, view: dict):
     """Do what the current page asks (the stand-in game plays a block); returns the response or None."""
     state = view["state"]
     page = view.get("page", {}).get("index")
+    if view.get("device_gate") and state not in journey.TERMINAL:
+        return client.post(f"/api/p/{token}/device", json=DESKTOP)
     if state == "consent":
         return client.post(f"/api/p/{token}/consent", json={"agree": True})
     if state == "text":

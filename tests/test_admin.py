@@ -41,7 +41,8 @@ def test_admin_routes_reject_missing_and_wrong_credentials(tmp_path: Path, metho
     app, study = make_app(tmp_path)
     client = client_for(app)
     enrol(client, study, "P1")
-    body = {"reason": "x"} if path.endswith("exclude") else {"n": 1} if path.endswith("links") else None
+    bodies = {"exclude": {"reason": "x"}, "links": {"n": 1}, "test": {"test": True}, "delete": {"confirm": True}}
+    body = bodies.get(path.rsplit("/", 1)[-1])
     r = client.request(method, path, json=body)
     assert r.status_code == 401, (method, path, r.status_code)
     for bad in ({"Authorization": "Bearer wrong"}, {"Authorization": f"Bearer {ADMIN}x"}):
@@ -94,7 +95,8 @@ def test_overview_shows_live_progress(tmp_path: Path) -> None:
                                      "episodes_done": 0, "n_episodes": 1}
     assert sum(r["filled"] for r in o["orders"]) == 2 and len(o["orders"]) == 6
     assert [r["active"] for r in o["orders"]][:2] == [1, 1]
-    assert o["links"]["open"].endswith("?PROLIFIC_PID={{%PROLIFIC_PID%}}")
+    assert o["links"]["open"].endswith(
+        "?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}")
     assert o["versions"][0]["current"] and o["versions"][0]["participants"] == 2
     assert o["status_counts"] == {"active": 2}
 

@@ -56,9 +56,15 @@ def test_bot_study_is_analysed_end_to_end(tmp_path):
     assert n_done >= 2, failed
 
     out = tmp_path / "report"
+    # bots are test participants: left out by default, kept with --include-test
     done = subprocess.run([sys.executable, "-m", "ida_study.cli", "analyze", "--db", db, "--out", str(out)],
                           capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "0 participants to analyse" in done.stderr, done.stderr
+    assert f"{N_BOTS} test participant(s) left out ({N_BOTS} bot); --include-test keeps them" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "ida_study.cli", "analyze", "--db", db, "--out", str(out),
+                           "--include-test"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    assert f"{N_BOTS} test participant(s) kept (--include-test)" in done.stdout
     assert f"{n_done} participants" in done.stdout
     shutil.rmtree(ARTIFACTS, ignore_errors=True)
     shutil.copytree(out, ARTIFACTS)

@@ -11,7 +11,7 @@ from game_support import LiveServer, test_controller
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
 from ida_study.app.models import Answer, Block, Connection, Episode, Participant, Step
-from ida_study.bots import run_bots
+from ida_study.bots import DESKTOP, run_bots
 from ida_study.study.links import link_path
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
@@ -154,6 +154,7 @@ def test_admin_sees_live_game_sessions(tmp_path):
                 path = link_path(open_link_for(s, study.current_version(s)), study.protocol)
                 s.commit()
             token = http.get(path.replace("{{%PROLIFIC_PID%}}", "adm-1")).headers["location"].split("/")[-1]
+            assert http.post(f"/api/p/{token}/device", json=DESKTOP).status_code == 200
             assert http.post(f"/api/p/{token}/consent", json={"agree": True}).status_code == 200
             assert http.post(f"/api/p/{token}/advance", json={"page": 1}).status_code == 200
             assert http.post(f"/api/p/{token}/advance", json={

@@ -13,6 +13,7 @@ from ida_study.envs import PAD_POSITIONS
 from ida_study.study import journey
 from sqlalchemy import func, select
 from study_support import (
+    pass_gate,
     DEMO,
     LEGACY,
     PAPER,
@@ -70,6 +71,7 @@ def test_reload_at_every_state_lands_on_the_same_state(tmp_path: Path) -> None:
     app, study = make_app(tmp_path)
     client = client_for(app)
     token = enrol(client, study, "P-reload")
+    pass_gate(client, token)
     seen = []
     while True:
         view = client.get(f"/api/p/{token}/state").json()
@@ -394,12 +396,19 @@ def test_open_link_same_id_same_participant_and_cookie_for_anonymous(tmp_path: P
     a = enrol(client, study, "SAME")
     assert enrol(client_for(app), study, "SAME") == a
     assert enrol(client_for(app), study, "OTHER") != a
+    p = participant(study, a)
+    assert p.external_id == "SAME" and p.link_id is not None
+
+
+def test_anonymous_visitors_without_participant_id_param(tmp_path: Path) -> None:
+    """A protocol without participant_id_param (a lab study) enrols each visitor with a fresh id."""
+    app, study = make_app(tmp_path, protocol=edit_protocol(tmp_path, DEMO, lambda d: d.pop("participant_id_param")))
     browser = client_for(app)
     anon = enrol(browser, study)
     assert enrol(browser, study) == anon  # the same browser again: the cookie remembers it
-    assert enrol(client_for(app), study) != anon  # another browser: a new participant
-    p = participant(study, a)
-    assert p.external_id == "SAME" and p.link_id is not None
+    other = enrol(client_for(app), study)
+    assert other != anon  # another browser: a new participant
+    assert participant(study, anon).external_id is None and participant(study, other).external_id is None
 
 
 def test_required_participant_id(tmp_path: Path) -> None:

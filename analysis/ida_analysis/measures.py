@@ -19,6 +19,7 @@ import yaml
 from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
+from ida_analysis.exclusions import apply_rules, parse_rules
 from ida_analysis.stats import AnalysisError
 
 TIDY_COLUMNS = ("participant", "condition", "measure", "value")
@@ -108,13 +109,18 @@ def _protocol_conditions(snapshot: str) -> tuple[list[dict], dict]:
     return conds, timing
 
 
-def measures_from_db(engine: Engine, protocol: str | None = None) -> StudyData:
-    """Measures of one protocol's completed, non-excluded participants in a study database."""
-    return measures_from_tables(load_tables(engine), protocol=protocol, source=str(engine.url))
+def measures_from_db(engine: Engine, protocol: str | None = None, include_test: bool = False,
+                     exclude: str | list | None = None) -> StudyData:
+    """Measures of one protocol's completed, non-excluded participants in a study database: test
+    participants left out unless ``include_test``; ``exclude``: data-quality rules
+    (`ida_analysis.exclusions`, e.g. ``"rtt_p95_ms>150,hidden_s>10"``)."""
+    return measures_from_tables(load_tables(engine), protocol=protocol, source=str(engine.url),
+                                include_test=include_test, exclude=exclude)
 
 
 def measures_from_tables(
-    tables: dict[str, pd.DataFrame], protocol: str | None = None, source: str = "database"
+    tables: dict[str, pd.DataFrame], protocol: str | None = None, source: str = "database",
+    include_test: bool = False, exclude: str | list | None = None,
 ) -> StudyData:
     """Per participant × condition measures from the study tables (see `load_tables`).
 
@@ -123,7 +129,9 @@ def measures_from_tables(
     questionnaire measures; the per-participant table; the episode table and IDA steps."""
     exclusions: list[str] = []
     notes: list[str] = []
-    protocol, included = _completed_participants(tables["participants"], protocol, source, exclusions)
+    rules = parse_rules(exclude) if isinstance(exclude, str) else list(exclude or [])
+    protocol, included = _completed_participants(tables["participants"], protocol, source, exclusions,
+                                                 include_test=include_test, rules=rules)
     pids = set(included["id"].tolist())
     snap_row = tables["protocol_versions"]
     snap_row = snap_row[snap_row["name"] == protocol].sort_values("protocol_version_id").iloc[-1]
@@ -148,11 +156,26 @@ def measures_from_tables(
 
 
 def _completed_participants(parts: pd.DataFrame, protocol: str | None, source: str,
-                            exclusions: list[str]) -> tuple[str, pd.DataFrame]:
-    """The protocol to analyse and its completed participants; says who was left out and why."""
+                            exclusions: list[str], include_test: bool = False,
+                            rules: list | None = None) -> tuple[str, pd.DataFrame]:
+    """The protocol to analyse and its completed participants; says who was left out and why
+    (test participants unless ``include_test``; those the data-quality ``rules`` hold for)."""
     if parts.empty:
         raise AnalysisError(f"{source}: the database has no participants")
     parts = parts.rename(columns={"participant_id": "id", "protocol_version": "version"})
+    tests = parts[parts["test_kind"].notna()] if "test_kind" in parts else parts.iloc[:0]
+    test_note = ""
+    if len(tests):
+        kinds = tests["test_kind"].value_counts().to_dict()
+        what = ", ".join(f"{v} {k}" for k, v in sorted(kinds.items()))
+        if include_test:
+            exclusions.append(f"{len(tests)} test participant(s) kept (--include-test): {what}.")
+        else:
+            parts = parts[parts["test_kind"].isna()]
+            test_note = f"{len(tests)} test participant(s) left out ({what}); --include-test keeps them"
+            exclusions.append(test_note + ".")
+            if parts.empty:
+                raise AnalysisError(f"{source}: 0 participants to analyse: {test_note}")
     names = sorted(parts["protocol_name"].dropna().unique())
     if protocol is None:
         if len(names) > 1:
@@ -178,8 +201,15 @@ def _completed_participants(parts: pd.DataFrame, protocol: str | None, source: s
         exclusions.append(f"{len(incomplete)} participant(s) who did not complete the study left out ("
                           + ", ".join(f"{v} {k}" for k, v in sorted(by.items())) + ").")
     if included.empty:
-        raise AnalysisError(f"{source}: protocol {protocol!r} has no completed, non-excluded participants "
-                            f"(statuses: {status_counts})")
+        raise AnalysisError(f"{source}: 0 participants to analyse: protocol {protocol!r} has no completed, "
+                            f"non-excluded participants (statuses: {status_counts})"
+                            + (f"; {test_note}" if test_note else ""))
+    if rules:
+        included, said = apply_rules(included, rules)
+        exclusions.extend(said)
+        if included.empty:
+            raise AnalysisError(f"{source}: 0 participants to analyse: the data-quality rules left out every "
+                                f"completed participant ({' '.join(said)})")
     return protocol, included
 
 

@@ -27,6 +27,7 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from ida_study.bot_script import PAGE_STATES, BotScript, PageBot, ScriptError
 from ida_study.pilots import make_pilot
+from ida_study.study.links import TEST_PARAM
 
 MAX_JOURNEY_STEPS = 200  # no real protocol needs this many page changes: a bound, not a target
 RECONNECTS = 5
@@ -217,10 +218,18 @@ def run(coro):
 
 
 def _bot_link(link_url: str, bot_id: str) -> str:
-    """Fill the recruiting-site placeholder (e.g. {{%PROLIFIC_PID%}}) of an open link with the bot's id."""
+    """Fill the recruiting-site placeholders (e.g. {{%PROLIFIC_PID%}}) of an open link with the bot's id
+    and mark the visit as a bot's (``ida_test=bot``: the server keeps it apart as a test participant)."""
     parts = urlsplit(link_url)
-    query = [(k, bot_id if ("{{" in v or "%" in v or not v) else v) for k, v in parse_qsl(parts.query, keep_blank_values=True)]
+    query = [(k, bot_id if ("{{" in v or "%" in v or not v) else v) for k, v in parse_qsl(parts.query, keep_blank_values=True)
+             if k != TEST_PARAM]
+    query.append((TEST_PARAM, "bot"))
     return urlunsplit(parts._replace(query=urlencode(query)))
+
+
+# What a bot tells the device gate: a desktop browser with a mouse and a 1280x720 window.
+DESKTOP = {"width": 1280, "height": 720, "screen_width": 1920, "screen_height": 1080, "max_touch_points": 0,
+           "fine_pointer": True, "hover": True, "mobile": False, "user_agent": "ida-study-bots"}
 
 
 async def _input_check(ws_url: str) -> list[str]:
@@ -276,6 +285,12 @@ async def run_participant(
             view = resp.json()
             for _ in range(MAX_JOURNEY_STEPS):
                 state = view["state"]
+                if view.get("device_gate") and state != "screened_out":  # before consent: no page of its own
+                    status, body = await post("/device", DESKTOP)
+                    if status != 200 or not body.get("device_ok"):
+                        raise BotError(f"the device gate refused the bot: HTTP {status}: {body.get('error', body)}")
+                    view = body["view"]
+                    continue
                 report.states.append(state)
                 if state in PAGE_STATES:
                     view = await pages.act(view, post, lambda: _input_check(f"{ws_base}/ws/input-check/{token}"))

@@ -4,6 +4,11 @@
 `write_export(engine, out_dir)` writes them as CSV files with the protocol snapshots beside them;
 `export_zip(engine, path)` packs the same into one zip for the dashboard's download. The columns
 are listed in COLUMNS and documented in docs/export.md (a test keeps the two in step).
+
+By default test participants (previews, bots, marked by the admin) and everything they produced
+are left out (``include_test=True`` keeps them), and recruiting-site ids (``external_id``,
+``session_id``) are pseudonymised with the study's salt (``with_ids=True`` keeps them). Episodes
+and participants carry the data-quality columns of `ida_study.quality`.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import json
 import re
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -24,14 +30,18 @@ from ida_study.app.models import (
     Answer,
     Block,
     Connection,
+    DataDeletion,
     Episode,
     Link,
     PageVisit,
     Participant,
     ProtocolVersion,
+    QualityEvent,
     Step,
     Transition,
 )
+from ida_study.quality import EPISODE_QUALITY, PARTICIPANT_QUALITY, episode_quality, participant_quality
+from ida_study.study.privacy import load_salt, pseudonym
 
 STEP_COLUMNS = list(STEP_FIELDS)  # every Step column but id and episode_id, in table order
 
@@ -44,24 +54,33 @@ def _attention(passed: bool | None):
     return select(func.count()).where(*cond).correlate(Participant).scalar_subquery()
 
 
-def _queries() -> dict[str, object]:
-    """One SELECT per exported table; labels are the CSV column names."""
+def _queries(include_test: bool = True) -> dict[str, object]:
+    """One SELECT per exported table; labels are the CSV column names. Without ``include_test``,
+    test participants' rows are left out of every table."""
     P, PV = Participant, ProtocolVersion
-    return {
+    tests = select(P.id).where(P.test_kind.is_not(None))
+
+    def real(query, column):
+        return query if include_test else query.where(column.not_in(tests))
+
+    queries = {
         "participants": select(
-            P.id.label("participant_id"), P.external_id, P.link_id, Link.kind.label("link_kind"),
+            P.id.label("participant_id"), P.external_id, P.study_id, P.session_id, P.test_kind, P.link_id,
+            Link.kind.label("link_kind"),
             P.protocol_version_id, PV.name.label("protocol_name"), PV.version.label("protocol_version"),
             PV.content_hash.label("protocol_hash"), P.order_index, P.condition_order, P.seed, P.state,
-            P.page_index, P.page_id, P.block_index, P.status, P.excluded_reason, P.completion_code,
+            P.page_index, P.page_id, P.block_index, P.status, P.excluded_reason, P.screened_reason, P.device,
+            P.completion_code,
             _attention(None).label("attention_checks"), _attention(False).label("attention_failed"),
-            P.user_agent, P.created_at, P.last_seen_at, P.completed_at,
+            P.user_agent, P.created_at, P.last_seen_at, P.completed_at, P.withdrawn_at,
         ).join(PV, P.protocol_version_id == PV.id).outerjoin(Link, P.link_id == Link.id).order_by(P.id),
         "protocol_versions": select(
             PV.id.label("protocol_version_id"), PV.name, PV.version, PV.content_hash, PV.source_path,
             PV.created_at, PV.snapshot,
         ).order_by(PV.id),
         "links": select(
-            Link.id.label("link_id"), Link.kind, Link.protocol_version_id, Link.note, Link.created_at, Link.used_at,
+            Link.id.label("link_id"), Link.kind, Link.condition_id, Link.protocol_version_id, Link.note,
+            Link.created_at, Link.used_at,
         ).order_by(Link.id),
         "transitions": select(
             Transition.id.label("transition_id"), Transition.participant_id, Transition.from_state,
@@ -98,11 +117,70 @@ def _queries() -> dict[str, object]:
             Answer.scale_max, Answer.anchors, Answer.value, Answer.text, Answer.choices, Answer.position,
             Answer.attention_expected, Answer.attention_passed, Answer.answered_at,
         ).order_by(Answer.id),
+        "quality_events": select(
+            QualityEvent.id.label("quality_event_id"), QualityEvent.participant_id, QualityEvent.kind,
+            QualityEvent.page_index, QualityEvent.started_at, QualityEvent.ended_at, QualityEvent.value_ms,
+        ).order_by(QualityEvent.id),
+        "data_deletions": select(
+            DataDeletion.id.label("data_deletion_id"), DataDeletion.participant_id, DataDeletion.by,
+            DataDeletion.reason, DataDeletion.rows, DataDeletion.at,
+        ).order_by(DataDeletion.id),
     }
+    participant_col = {"participants": P.id, "transitions": Transition.participant_id,
+                       "page_visits": PageVisit.participant_id, "connections": Connection.participant_id,
+                       "blocks": Block.participant_id, "episodes": Episode.participant_id,
+                       "steps": Episode.participant_id, "answers": Answer.participant_id,
+                       "quality_events": QualityEvent.participant_id}
+    return {name: real(q, participant_col[name]) if name in participant_col else q for name, q in queries.items()}
 
 
 TABLES = tuple(_queries())
-COLUMNS: dict[str, list[str]] = {name: [c.name for c in q.selected_columns] for name, q in _queries().items()}
+# Columns computed after the query (ida_study.quality), appended to the table's own.
+DERIVED = {"episodes": EPISODE_QUALITY, "participants": PARTICIPANT_QUALITY}
+COLUMNS: dict[str, list[str]] = {name: [c.name for c in q.selected_columns] + DERIVED.get(name, [])
+                                 for name, q in _queries().items()}
+PSEUDONYMISED = ("external_id", "session_id")  # participants' columns hashed unless --with-ids
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What an export leaves out: test participants (unless ``include_test``) and the recruiting
+    site's ids (pseudonymised with ``salt`` unless ``with_ids``)."""
+
+    include_test: bool = False
+    with_ids: bool = False
+    salt: bytes | None = None
+
+    def __post_init__(self) -> None:
+        if not self.with_ids and self.salt is None:
+            raise ValueError("pseudonymised ids need the study's salt (or export with_ids=True)")
+
+
+# The analysis's own read of the database: every participant, real ids never needed.
+ALL_ROWS = ExportOptions(include_test=True, with_ids=True)
+
+
+def count_tests(engine: Engine) -> dict[str, int]:
+    """Test participants in the database, by kind (preview, bot, admin)."""
+    with engine.connect() as conn:
+        rows = conn.execute(select(Participant.test_kind, func.count()).where(Participant.test_kind.is_not(None))
+                            .group_by(Participant.test_kind)).all()
+    return {k: int(n) for k, n in rows}
+
+
+def _finish(name: str, df: pd.DataFrame, conn, options: ExportOptions) -> pd.DataFrame:
+    """Add the derived quality columns; pseudonymise ids."""
+    if name == "episodes":
+        q = episode_quality(conn, df["episode_id"].tolist())
+        df = df.merge(q, on="episode_id", how="left")
+    elif name == "participants":
+        eps = _frame(conn, _queries(True)["episodes"])
+        eps = eps.merge(episode_quality(conn), on="episode_id", how="left")
+        df = df.merge(participant_quality(conn, eps), on="participant_id", how="left")
+        if not options.with_ids:
+            for col in PSEUDONYMISED:
+                df[col] = df[col].map(lambda v: pseudonym(options.salt, v) if isinstance(v, str) else v)
+    return df
 
 
 def _kinds(query) -> tuple[list[str], list[str]]:
@@ -127,11 +205,13 @@ def _frame(conn, query) -> pd.DataFrame:
     return _tidy(df, *_kinds(query))
 
 
-def export_tables(engine: Engine, tables: tuple[str, ...] = TABLES) -> dict[str, pd.DataFrame]:
-    """Every exported table as a DataFrame (columns as in COLUMNS / docs/export.md)."""
-    queries = _queries()
+def export_tables(engine: Engine, tables: tuple[str, ...] = TABLES,
+                  options: ExportOptions = ALL_ROWS) -> dict[str, pd.DataFrame]:
+    """Every exported table as a DataFrame (columns as in COLUMNS / docs/export.md); by default
+    with every participant and their ids as stored (the analysis decides what to leave out)."""
+    queries = _queries(options.include_test)
     with engine.connect() as conn:
-        return {name: _frame(conn, queries[name]) for name in tables}
+        return {name: _finish(name, _frame(conn, queries[name]), conn, options) for name in tables}
 
 
 def _snapshot_name(row: pd.Series) -> str:
@@ -139,15 +219,19 @@ def _snapshot_name(row: pd.Series) -> str:
     return f"protocols/{row['protocol_version_id']}-{safe}-{row['content_hash'][:12]}.yaml"
 
 
-def write_export(engine: Engine, out_dir: str | Path, step_chunk: int = 50_000) -> list[Path]:
+def write_export(engine: Engine, out_dir: str | Path, step_chunk: int = 50_000,
+                 options: ExportOptions | None = None) -> list[Path]:
     """Write every table as ``out_dir/<table>.csv`` and each protocol snapshot under ``protocols/``.
 
+    ``options``: tests left out and ids pseudonymised by default (the salt beside the database).
     Steps are streamed in chunks so a large study does not need to fit in memory. Returns the
     files written.
     """
+    if options is None:
+        options = ExportOptions(salt=load_salt(engine.url.render_as_string(hide_password=False)))
     out = Path(out_dir)
     (out / "protocols").mkdir(parents=True, exist_ok=True)
-    queries = _queries()
+    queries = _queries(options.include_test)
     written: list[Path] = []
     with engine.connect() as conn:
         for name, query in queries.items():
@@ -162,7 +246,7 @@ def write_export(engine: Engine, out_dir: str | Path, step_chunk: int = 50_000) 
                         path, mode="a", header=False, index=False
                     )
             else:
-                df = _frame(conn, query)
+                df = _finish(name, _frame(conn, query), conn, options)
                 df.to_csv(path, index=False)
                 if name == "protocol_versions":
                     for _, row in df.iterrows():
@@ -174,6 +258,8 @@ def write_export(engine: Engine, out_dir: str | Path, step_chunk: int = 50_000) 
         "exported_at": datetime.now(UTC).isoformat(),
         "database": engine.url.render_as_string(hide_password=True),
         "tables": {name: COLUMNS[name] for name in queries},
+        "test_participants": "included" if options.include_test else {"left_out": count_tests(engine)},
+        "ids": "as collected" if options.with_ids else "pseudonymised (salted HMAC-SHA256, salt beside the database)",
         "docs": "docs/export.md",
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
@@ -181,11 +267,11 @@ def write_export(engine: Engine, out_dir: str | Path, step_chunk: int = 50_000) 
     return written
 
 
-def export_zip(engine: Engine, path: str | Path) -> Path:
+def export_zip(engine: Engine, path: str | Path, options: ExportOptions | None = None) -> Path:
     """The export of ``write_export`` packed into one zip file at ``path``."""
     path = Path(path)
     with tempfile.TemporaryDirectory(prefix="ida-export-") as tmp:
-        files = write_export(engine, tmp)
+        files = write_export(engine, tmp, options=options)
         with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for f in files:
                 zf.write(f, f.relative_to(tmp).as_posix())

@@ -4,7 +4,8 @@ Nouns: a ProtocolVersion (content-hashed snapshot of a protocol file); Links han
 participants; a Participant (token, assigned order, seed, journey state); their Transitions
 between journey states; Connections (websocket sessions, for disconnect logs); Blocks and their
 Episodes; every Step of every episode; Answers to questionnaire items; PageVisits (time on each
-page of the study flow).
+page of the study flow); QualityEvents (hidden tab, unfocused window, round-trip times: the
+data-quality signals); DataDeletions (the audit of deleted participant data, without personal data).
 """
 
 from __future__ import annotations
@@ -48,7 +49,9 @@ class Link(Base):
     __tablename__ = "links"
     id: Mapped[int] = mapped_column(primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)
-    kind: Mapped[str] = mapped_column(String(10))  # "open" | "single"
+    kind: Mapped[str] = mapped_column(String(10))  # "open" | "single" | "preview"
+    # A preview link of one condition (its block, then the pages after the blocks); None: the whole flow.
+    condition_id: Mapped[str | None] = mapped_column(String(100))
     protocol_version_id: Mapped[int] = mapped_column(ForeignKey("protocol_versions.id"))
     note: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
@@ -60,6 +63,14 @@ class Participant(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)  # unguessable, in the participant URL
     external_id: Mapped[str | None] = mapped_column(String(200), index=True)  # e.g. PROLIFIC_PID
+    # Salted hash of external_id (study/privacy.py): recognises a returning decliner after their id
+    # is dropped, and is what exports show instead of the id.
+    external_id_hash: Mapped[str | None] = mapped_column(String(64), index=True)
+    study_id: Mapped[str | None] = mapped_column(String(200))  # the recruiting site's study id (STUDY_ID)
+    session_id: Mapped[str | None] = mapped_column(String(200))  # and its session id (SESSION_ID)
+    # A test participant (never analysed or exported unless asked): "preview" (a dashboard preview
+    # link), "bot" (`ida-study bots`) or "admin" (marked on the dashboard); None: a real participant.
+    test_kind: Mapped[str | None] = mapped_column(String(20), index=True)
     link_id: Mapped[int | None] = mapped_column(ForeignKey("links.id"))
     protocol_version_id: Mapped[int] = mapped_column(ForeignKey("protocol_versions.id"))
     order_index: Mapped[int] = mapped_column(Integer)  # row of the protocol's order table
@@ -74,8 +85,13 @@ class Participant(Base):
     block_index: Mapped[int] = mapped_column(Integer, default=0)  # current test block (0-based)
     # Answers typed on the current page but not yet submitted: {"page_index": i, "answers": {...}}
     draft: Mapped[dict | None] = mapped_column(JSON)
-    status: Mapped[str] = mapped_column(String(20), default="active")  # active|completed|declined|excluded|abandoned
+    # active|completed|declined|excluded|abandoned|screened_out|withdrawn|expired
+    status: Mapped[str] = mapped_column(String(20), default="active")
     excluded_reason: Mapped[str | None] = mapped_column(Text)
+    # The device gate (study/device.py): what the browser reported, and why it was refused (if it was).
+    device: Mapped[dict | None] = mapped_column(JSON)
+    screened_reason: Mapped[str | None] = mapped_column(Text)
+    withdrawn_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     completion_code: Mapped[str | None] = mapped_column(String(100))
     user_agent: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
@@ -83,6 +99,10 @@ class Participant(Base):
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
     protocol_version: Mapped[ProtocolVersion] = relationship()
+
+    @property
+    def is_test(self) -> bool:
+        return self.test_kind is not None
 
 
 class Transition(Base):
@@ -219,3 +239,32 @@ class Answer(Base):
     attention_passed: Mapped[bool | None] = mapped_column(Boolean)
     position: Mapped[int | None] = mapped_column(Integer)  # 0-based position shown
     answered_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class QualityEvent(Base):
+    """A data-quality signal from the participant's browser, in server time: a stretch with the tab
+    hidden (``hidden``) or the window unfocused (``blur``), from ``started_at`` to ``ended_at``; or
+    a websocket round trip (``rtt``, ``value_ms``) or an input-to-frame latency (``input_latency``)."""
+
+    __tablename__ = "quality_events"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    kind: Mapped[str] = mapped_column(String(20))  # hidden | blur | rtt | input_latency
+    page_index: Mapped[int | None] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    value_ms: Mapped[float | None] = mapped_column(Float)
+
+
+class DataDeletion(Base):
+    """Audit of a participant's data deleted (withdrawal, or the admin): who asked, when, how many
+    rows of each table. No personal data: the internal participant id only (the row it names is
+    stripped or gone)."""
+
+    __tablename__ = "data_deletions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    participant_id: Mapped[int] = mapped_column(Integer, index=True)  # no foreign key: the row may be gone
+    by: Mapped[str] = mapped_column(String(20))  # participant | admin
+    reason: Mapped[str | None] = mapped_column(Text)
+    rows: Mapped[dict] = mapped_column(JSON)  # table name -> rows deleted
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -25,6 +25,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--csv", type=Path, help="tidy CSV with columns participant, condition, measure, value")
     p.add_argument("--out", type=Path, required=True, help="directory for the report files (created)")
     p.add_argument("--protocol", help="protocol name (needed when the database holds several)")
+    p.add_argument("--include-test", action="store_true",
+                   help="keep test participants (previews, bots, marked by the admin); left out by default")
+    p.add_argument("--exclude", metavar="RULES",
+                   help="data-quality rules: leave out participants for whom any rule holds, e.g. "
+                   "'rtt_p95_ms>150,hidden_s>10,attention_failed>0' (syntax and metrics: docs/analysis.md)")
     add_test_options(p)
     p.set_defaults(func=run)
 
@@ -65,11 +70,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = options_from_args(args)
         if args.csv is not None:
-            if args.protocol:
-                raise AnalysisError("--protocol applies to --db only; a tidy CSV holds one study")
+            for flag, given in (("--protocol", args.protocol), ("--include-test", args.include_test),
+                                ("--exclude", args.exclude)):
+                if given:
+                    raise AnalysisError(f"{flag} applies to --db only; a tidy CSV holds one study's values")
             data = measures_from_csv(args.csv)
         else:
-            data = measures_from_db(_engine(args.db), protocol=args.protocol)
+            data = measures_from_db(_engine(args.db), protocol=args.protocol, include_test=args.include_test,
+                                    exclude=args.exclude)
         result = analyze(data, options)
         files = write_report(result, args.out)
     except AnalysisError as exc:
@@ -79,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"ida-study analyze: error: cannot write the report to {args.out}: {exc.strerror or exc}",
               file=sys.stderr)
         return 2
+    for line in data.exclusions:
+        if "test participant" in line or "data-quality rules" in line or "not measured" in line:
+            print(line)
     print(f"{len(result.tests)} tests over {result.tests['measure'].nunique()} measures, "
           f"{data.tidy['participant'].nunique()} participants; wrote {len(files)} files to {args.out}")
     print(f"report: {files['report.html']}")

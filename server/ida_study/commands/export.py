@@ -19,6 +19,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default: IDA_STUDY_DB, else sqlite:///ida_study.db)")
     p.add_argument("--out", required=True, type=Path, help="output directory (created), or zip file with --zip")
     p.add_argument("--zip", action="store_true", help="write one zip file at --out")
+    p.add_argument("--include-test", action="store_true",
+                   help="keep test participants (previews, bots, marked by the admin); left out by default")
+    p.add_argument("--with-ids", action="store_true",
+                   help="keep the recruiting site's participant and session ids; by default they are "
+                   "pseudonymised (salted hash; the salt is kept beside the database)")
     p.set_defaults(func=run)
 
 
@@ -28,7 +33,8 @@ def run(args: argparse.Namespace) -> int:
 
     from ida_study.app.config import Settings
     from ida_study.app.db import make_engine
-    from ida_study.export import export_zip, write_export
+    from ida_study.export import ExportOptions, count_tests, export_zip, write_export
+    from ida_study.study.privacy import load_salt
 
     if args.db is None:
         args.db = Settings().db
@@ -47,10 +53,29 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"export: {args.db} is not an IDA Study database (no table {', '.join(sorted(missing))})", file=sys.stderr)
         return 2
+    try:
+        salt = None if args.with_ids else load_salt(args.db)
+    except OSError as exc:
+        print(f"export: cannot read or create the salt file beside the database: {exc}", file=sys.stderr)
+        return 2
+    options = ExportOptions(include_test=args.include_test, with_ids=args.with_ids, salt=salt)
+    tests = count_tests(engine)
+    n_tests = sum(tests.values())
+    if args.include_test:
+        print(f"test participants kept: {n_tests}" + (f" ({_kinds(tests)})" if n_tests else ""))
+    else:
+        print(f"test participants left out: {n_tests}" + (f" ({_kinds(tests)}); --include-test keeps them"
+                                                           if n_tests else ""))
+    print("recruiting-site ids: " + ("as collected (--with-ids)" if args.with_ids else
+                                     "pseudonymised (salted hash; --with-ids keeps them)"))
     if args.zip:
-        path = export_zip(engine, args.out)
+        path = export_zip(engine, args.out, options)
         print(f"wrote {path}")
     else:
-        files = write_export(engine, args.out)
+        files = write_export(engine, args.out, options=options)
         print(f"wrote {len(files)} files to {args.out}")
     return 0
+
+
+def _kinds(counts: dict[str, int]) -> str:
+    return ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))

@@ -6,6 +6,10 @@ longer are released (status abandoned; active again if they return), so dropouts
 their rows looking full. Counting is by the actual
 block sequence, across every version of the same protocol name, so fixing a typo in a consent
 text (a new version) does not reset the balance.
+
+Test participants are balanced apart: real participants' fill counts real participants only, and
+`ida-study bots` fill theirs among bots, so a rehearsal never shifts the real study's balance.
+Previews are never assigned (study/links.py) and never counted.
 """
 
 from __future__ import annotations
@@ -43,9 +47,10 @@ def _as_utc(ts: datetime) -> datetime:
 
 
 def order_counts(
-    session: Session, protocol: Protocol, stale_after_s: float, now: datetime | None = None
+    session: Session, protocol: Protocol, stale_after_s: float, now: datetime | None = None, test: bool = False
 ) -> list[int]:
-    """How many participants fill each row of ``protocol``'s order table (completed + recently active)."""
+    """How many participants fill each row of ``protocol``'s order table (completed + recently
+    active): real participants, or with ``test`` the bots."""
     now = now or datetime.now(UTC)
     cutoff = now - timedelta(seconds=stale_after_s)
     rows = [
@@ -59,7 +64,8 @@ def order_counts(
     stmt = (
         select(Participant)
         .join(ProtocolVersion, Participant.protocol_version_id == ProtocolVersion.id)
-        .where(ProtocolVersion.name == protocol.name, Participant.status.in_(("completed", "active")))
+        .where(ProtocolVersion.name == protocol.name, Participant.status.in_(("completed", "active")),
+               Participant.test_kind == "bot" if test else Participant.test_kind.is_(None))
     )
     for p in session.scalars(stmt):
         if p.status == "active" and _as_utc(p.last_seen_at) < cutoff and p.id not in connected:
@@ -98,7 +104,7 @@ def release_stale(
 
 
 def assign(
-    session: Session, protocol: Protocol, stale_after_s: float, now: datetime | None = None
+    session: Session, protocol: Protocol, stale_after_s: float, now: datetime | None = None, test: bool = False
 ) -> Assignment:
     """Choose the least-filled order for a newcomer, with a fresh random seed.
 
@@ -106,7 +112,7 @@ def assign(
     so two arrivals at the same moment do not both see the same counts.
     """
     release_stale(session, protocol, stale_after_s, now)
-    counts = order_counts(session, protocol, stale_after_s, now)
+    counts = order_counts(session, protocol, stale_after_s, now, test=test)
     idx = least_filled(counts)
     order = order_table(protocol)[idx]
     return Assignment(

@@ -27,6 +27,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ida_study.app.models import Block, Episode, PageVisit, Participant, Transition
+from ida_study.study import device as dev
 from ida_study.study import questionnaire as qn
 from ida_study.study.blockspec import BlockSpec
 from ida_study.study.errors import ErrorKind, JourneyError
@@ -37,21 +38,27 @@ from ida_study.study.steps import (
     COMPLETED,
     CONSENT,
     DECLINED,
+    DELETED,
     EXCLUDED,
+    EXPIRED,
     GAME_STATES,
     INPUT_CHECK,
+    OFF_SEQUENCE,
     PRACTICE,
     QUESTIONNAIRE,
+    SCREENED_OUT,
     TERMINAL,
     TEXT,
+    WITHDRAWN,
     Step,
     derive_seed,
     plan_of,
 )
 
 __all__ = [
-    "BLOCK", "COMPLETED", "CONSENT", "DECLINED", "EXCLUDED", "INPUT_CHECK", "PRACTICE", "QUESTIONNAIRE",
-    "TERMINAL", "TEXT", "ErrorKind", "JourneyError", "derive_seed",
+    "BLOCK", "COMPLETED", "CONSENT", "DECLINED", "DELETED", "EXCLUDED", "EXPIRED", "INPUT_CHECK", "OFF_SEQUENCE",
+    "PRACTICE", "QUESTIONNAIRE", "SCREENED_OUT", "TERMINAL", "TEXT", "WITHDRAWN", "ErrorKind", "JourneyError",
+    "derive_seed",
 ]
 
 INPUT_CHECKS = ("left", "right", "main")
@@ -135,17 +142,20 @@ def _next(session: Session, p: Participant, detail: dict | None = None, timeout_
     _enter(session, p, steps_of(p)[p.page_index + 1], detail)
 
 
-def enter(session: Session, p: Participant) -> None:
-    """Put a newly inserted participant on the first step of their sequence."""
+def enter(session: Session, p: Participant, index: int = 0) -> None:
+    """Put a newly inserted participant on the first step of their sequence (a preview of one
+    condition: on step ``index``)."""
     session.flush()  # the participant needs its id for the transition row
     p.state = None  # type: ignore[assignment]  # the arrival has no previous state
-    _enter(session, p, steps_of(p)[0])
+    _enter(session, p, steps_of(p)[index], {"preview_from": index} if index else None)
 
 
 def _require(p: Participant, page: int | None, *states: str) -> Step:
     """The current step, if the request is for it (``page``) and it is one of ``states``."""
     if p.state in TERMINAL:
         raise JourneyError(ErrorKind.ENDED, f"the study has ended for this participant ({p.state})", {"state": p.state})
+    if gate_pending(p):
+        raise JourneyError(ErrorKind.NOT_NOW, "the device check comes first (POST /device)", {"device_check": True})
     step = current_step(p)
     if page is not None and page != p.page_index:
         raise JourneyError(ErrorKind.OUT_OF_DATE,
@@ -181,14 +191,21 @@ def _check_timeout(session: Session, p: Participant, step: Step) -> None:
 
 def consent(session: Session, p: Participant, agree: bool, page: int | None = None) -> None:
     """Consent given (→ the next page) or refused (→ declined; personal data dropped)."""
-    _require(p, page, CONSENT)
+    if agree or not gate_pending(p):
+        _require(p, page, CONSENT)
+    elif p.state != CONSENT:  # refusing needs no device check, but it must be the consent page
+        raise JourneyError(ErrorKind.ENDED if p.state in TERMINAL else ErrorKind.NOT_NOW,
+                           f"not on the consent page ({p.state})", {"state": p.state})
     if agree:
         _next(session, p, {"consent": True})
         return
-    # A refusal keeps only the fact of it: no recruiting-site id, no browser details.
+    # A refusal keeps only the fact of it: no recruiting-site id (its salted hash stays, so that the
+    # link recognises them if they come back), no browser details.
     _leave(session, p)
     p.external_id = None
+    p.study_id = p.session_id = None
     p.user_agent = None
+    p.device = None
     p.status = "declined"
     _record(session, p, DECLINED, None, {"consent": False})
 
@@ -289,7 +306,7 @@ def current_block(session: Session, participant: Participant) -> BlockSpec | Non
     """
     p = participant
     # An abandoned participant who reconnects plays on (the page marks them active again).
-    if p.status not in ("active", "abandoned") or p.state not in GAME_STATES:
+    if p.status not in ("active", "abandoned") or p.state not in GAME_STATES or gate_pending(p):
         return None
     protocol = protocol_of(p)
     step = current_step(p)
@@ -361,7 +378,7 @@ def finish_block(session: Session, participant: Participant) -> None:
 
 
 def _status_transition(session: Session, p: Participant, detail: dict) -> None:
-    step = current_step(p) if p.state not in (DECLINED, EXCLUDED) else None
+    step = current_step(p) if p.state not in OFF_SEQUENCE else None
     session.add(Transition(participant_id=p.id, from_state=p.state, to_state=p.state,
                            page_index=p.page_index, page_id=p.page_id,
                            block_index=step.block_index if step else None, detail=detail, at=_now()))
@@ -391,8 +408,8 @@ def exclude(session: Session, p: Participant, reason: str) -> None:
         raise JourneyError(ErrorKind.INVALID, "give a reason for the exclusion")
     if p.status == "excluded":
         raise JourneyError(ErrorKind.CONFLICT, "this participant is already excluded")
-    if p.status == "declined":
-        raise JourneyError(ErrorKind.CONFLICT, "this participant declined consent; there is nothing to exclude")
+    if p.status in ("declined", "screened_out", "withdrawn", "deleted"):
+        raise JourneyError(ErrorKind.CONFLICT, f"this participant is {p.status}; there is nothing to exclude")
     _leave(session, p)
     p.status = "excluded"
     p.excluded_reason = reason
@@ -411,7 +428,7 @@ def progress(p: Participant) -> dict:
 
 def page_label(p: Participant) -> str:
     """The current page for the researcher: e.g. ``4/12 questionnaire block[1]``, or the end state."""
-    if p.state in (DECLINED, EXCLUDED):
+    if p.state in OFF_SEQUENCE:
         return p.state
     step = current_step(p)
     return f"{p.page_index + 1}/{len(steps_of(p))} {step.state} {step.page_id}"
@@ -444,12 +461,35 @@ def state_view(session: Session, p: Participant) -> dict:
         "labels": [protocol.condition(c).label for c in p.condition_order],
         "block_index": None,
     }
+    limit = time_limit(p, protocol)
+    if limit is not None and p.state not in TERMINAL:
+        view["time_limit"] = limit
     if p.state == DECLINED:
         view["message_html"] = md.markdown(protocol.texts.declined)
         return view
     if p.state == EXCLUDED:
         view["message_html"] = md.markdown(protocol.texts.excluded)
         return view
+    if p.state == SCREENED_OUT:
+        gate = protocol.device or dev.DeviceGate()
+        reason = p.screened_reason or ""
+        message = gate.message or dev.REASONS.get(reason, "This study cannot run on this device.")
+        if reason == "window_too_small" and p.device:
+            message = dev.REASONS[reason].format(width=p.device.get("width"), height=p.device.get("height"),
+                                                 min_width=gate.min_width, min_height=gate.min_height)
+        view["message_html"] = md.markdown(message)
+        view["screened"] = {"reason": reason, "retry": reason not in dev.FINAL_REASONS}
+        view["device_gate"] = dev.gate_view(gate)
+        return view
+    if p.state in (WITHDRAWN, DELETED):
+        view["message_html"] = md.markdown(protocol.texts.withdrawn if p.state == WITHDRAWN else protocol.texts.excluded)
+        return view
+    if p.state == EXPIRED:
+        view["message_html"] = md.markdown(protocol.texts.expired)
+        return view
+    if gate_pending(p):
+        view["device_gate"] = dev.gate_view(protocol.device)
+    view["withdraw"] = {"data": protocol.withdrawal, "text": protocol.texts.withdraw}
     step = current_step(p)
     view["block_index"] = step.block_index
     view["progress"] = progress(p)
@@ -489,3 +529,102 @@ def state_view(session: Session, p: Participant) -> dict:
     elif step.state == COMPLETED:
         view["completion"] = completion_view(p, page)
     return view
+
+
+# -- device gate, withdrawal, time limit --------------------------------------------------------
+
+
+def gate_pending(p: Participant) -> bool:
+    """True while the protocol's device check has not passed for this participant."""
+    if p.state in TERMINAL:
+        return False
+    return protocol_of(p).device is not None and p.device is None
+
+
+def check_device(session: Session, p: Participant, report: dev.DeviceReport, reassign=None) -> bool:
+    """Record the device gate's verdict on ``report``; True if the device may take part.
+
+    A refusal screens the participant out (status screened_out: no order slot) with the reason.
+    A screened-out participant whose window was too small may check again; a pass reinstates them,
+    with ``reassign(session, p)`` choosing their order afresh (their old slot was released).
+    """
+    protocol = protocol_of(p)
+    gate = protocol.device
+    if gate is None:
+        raise JourneyError(ErrorKind.NOT_NOW, "this study has no device check")
+    retry = p.state == SCREENED_OUT and p.screened_reason not in dev.FINAL_REASONS
+    if p.state in TERMINAL and not retry:
+        raise JourneyError(ErrorKind.ENDED, f"the study has ended for this participant ({p.state})", {"state": p.state})
+    if p.device is not None and not retry:
+        raise JourneyError(ErrorKind.OUT_OF_DATE, "the device check has passed already")
+    measured = report.model_dump(exclude={"user_agent"})
+    verdict = dev.refusal(gate, report)
+    if verdict is not None:
+        code, _message = verdict
+        if p.state != SCREENED_OUT:
+            _leave(session, p)
+            p.status = "screened_out"
+            _record(session, p, SCREENED_OUT, None, {"device_refused": code, "device": measured})
+        else:
+            _status_transition(session, p, {"device_refused": code, "device": measured})
+        p.screened_reason = code
+        p.device = {**measured, "refused": code}
+        return False
+    p.device = {**measured, "refused": None}
+    if retry:
+        # back on the page they were refused on, as a newcomer to the assignment
+        p.status = "active"
+        p.screened_reason = None
+        if reassign is not None:
+            reassign(session, p)
+        step = current_step(p)
+        _record(session, p, step.state, step, {"device": measured, "reinstated": True})
+        session.add(PageVisit(participant_id=p.id, page_index=step.index, page_id=step.page_id, kind=step.state,
+                              block_index=step.block_index, condition_id=step.condition_id, entered_at=_now()))
+    # a pass is recorded in Participant.device (a refusal also as a transition, with its reason)
+    return True
+
+
+def withdraw(session: Session, p: Participant) -> str:
+    """The participant withdraws: their data is deleted, or kept and flagged, as the protocol says.
+    Returns "delete" or "keep"."""
+    from ida_study.study.privacy import delete_participant_data
+
+    if p.state in (WITHDRAWN, DELETED):
+        raise JourneyError(ErrorKind.ENDED, "you have already withdrawn from this study", {"state": p.state})
+    if p.state in (DECLINED, SCREENED_OUT):
+        raise JourneyError(ErrorKind.ENDED, f"the study has ended for this participant ({p.state})", {"state": p.state})
+    mode = protocol_of(p).withdrawal
+    _leave(session, p)
+    if mode == "delete":
+        delete_participant_data(session, p, by="participant", reason="withdrawal")
+    else:
+        p.status = "withdrawn"
+        _record(session, p, WITHDRAWN, None, {"withdrawn": True, "data": "kept"})
+    p.withdrawn_at = _now()
+    return mode
+
+
+def time_limit(p: Participant, protocol: Protocol | None = None) -> dict | None:
+    """The protocol's maximum duration for this participant: seconds left and when to warn."""
+    limits = (protocol or protocol_of(p)).limits
+    if limits is None:
+        return None
+    used = (_now() - _as_utc(p.created_at)).total_seconds() if p.created_at else 0.0
+    left = limits.max_minutes * 60 - used
+    return {"remaining_seconds": round(max(0.0, left), 1), "warn_seconds": limits.warn_minutes * 60,
+            "max_minutes": limits.max_minutes}
+
+
+def check_expiry(session: Session, p: Participant) -> bool:
+    """End the study for a participant past the maximum duration (never in the middle of a game
+    page: the block ends first). Returns True if it ended now."""
+    if p.state in TERMINAL or p.state in GAME_STATES or p.status not in ("active", "abandoned"):
+        return False
+    limit = time_limit(p)
+    if limit is None or limit["remaining_seconds"] > 0:
+        return False
+    _leave(session, p)
+    p.status = "expired"
+    _record(session, p, EXPIRED, None, {"max_minutes": limit["max_minutes"]})
+    return True

@@ -3,21 +3,36 @@
 An *open* link serves many participants; each brings a recruiting-site id in a URL parameter
 (the protocol's ``participant_id_param``, e.g. ``PROLIFIC_PID``), and the same id always returns
 the same participant. A *single-use* link enrols exactly one participant; opening it again
-returns that participant. Tokens are unguessable (``secrets``).
+returns that participant. A *preview* link (on the dashboard, and printed by ``serve``) makes a
+fresh test participant at every visit, outside counterbalancing: the whole flow in the first order,
+or one condition (``Link.condition_id``): that condition's block and the pages after the blocks.
+Tokens are unguessable (``secrets``).
+
+A recruiting-site id that is missing, empty or the site's unfilled placeholder
+(``{{%PROLIFIC_PID%}}``) is no id: such a visit of an open link enrols nobody (when the protocol
+requires the id). The site's study and session ids are stored beside it.
 """
 
 from __future__ import annotations
 
 import secrets
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
-from sqlalchemy import select
+from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
 from ida_study.app.models import Link, Participant, ProtocolVersion
 from ida_study.study import journey
-from ida_study.study.assignment import assign
+from ida_study.study.assignment import Assignment, assign
+from ida_study.study.counterbalance import block_sequence, order_table
+from ida_study.study.privacy import pseudonym, real_id
 from ida_study.study.protocol import Protocol, protocol_from_snapshot
+
+TEST_KINDS = ("preview", "bot", "admin")
+# `ida-study bots` adds this query parameter; its participants are tests (a marker, not a secret:
+# the dashboard shows it and the admin may mark a participant as real or test).
+TEST_PARAM = "ida_test"
 
 
 def new_token(nbytes: int = 16) -> str:
@@ -52,12 +67,34 @@ def create_single_links(session: Session, version: ProtocolVersion, n: int, note
     return links
 
 
+def preview_links_for(session: Session, version: ProtocolVersion, protocol: Protocol) -> dict[str | None, Link]:
+    """The preview links of ``version``'s protocol: the whole flow (key None) and one per condition."""
+    stmt = (
+        select(Link)
+        .join(ProtocolVersion, Link.protocol_version_id == ProtocolVersion.id)
+        .where(Link.kind == "preview", ProtocolVersion.name == version.name)
+        .order_by(Link.id)
+    )
+    links: dict[str | None, Link] = {}
+    for link in session.scalars(stmt):
+        links.setdefault(link.condition_id, link)
+    for cid in [None, *[c.id for c in protocol.conditions]]:
+        if cid not in links:
+            note = "preview: whole flow" if cid is None else f"preview: condition {cid}"
+            links[cid] = Link(token=new_token(), kind="preview", condition_id=cid, protocol_version_id=version.id,
+                              note=note)
+            session.add(links[cid])
+    session.flush()
+    return links
+
+
 def link_path(link: Link, protocol: Protocol) -> str:
     """The link's path to hand out; open links show where the recruiting site puts its id."""
     path = f"/s/{link.token}"
     if link.kind == "open" and protocol.participant_id_param:
-        param = protocol.participant_id_param
-        path += f"?{param}={{{{%{param}%}}}}"  # Prolific's placeholder syntax, e.g. {{%PROLIFIC_PID%}}
+        params = [protocol.participant_id_param, protocol.study_id_param, protocol.session_id_param]
+        # Prolific's placeholder syntax, e.g. {{%PROLIFIC_PID%}}: the site fills them in
+        path += "?" + "&".join(f"{param}={{{{%{param}%}}}}" for param in params if param)
     return path
 
 
@@ -71,35 +108,70 @@ def _version_for(session: Session, link: Link, current: ProtocolVersion | None) 
     return own
 
 
+@dataclass(frozen=True)
+class Visit:
+    """What a link visit brings: the recruiting site's ids (as given) and whether it is a test."""
+
+    external_id: str | None = None
+    study_id: str | None = None
+    session_id: str | None = None
+    test_kind: str | None = None  # "bot" from `ida-study bots`
+
+
+def _preview_assignment(protocol: Protocol, condition_id: str | None) -> Assignment:
+    if condition_id is None:
+        order = order_table(protocol)[0]
+        return Assignment(order_index=0, condition_order=block_sequence(order, protocol.blocks_per_condition,
+                                                                         protocol.block_repeat),
+                          seed=secrets.randbelow(2**31 - 1))
+    protocol.condition(condition_id)  # KeyError for a condition the protocol no longer has
+    return Assignment(order_index=-1, condition_order=[condition_id], seed=secrets.randbelow(2**31 - 1))
+
+
+def _first_block_step(p: Participant) -> int:
+    """The first step of a one-condition preview: its instructions, or its block."""
+    return next(s.index for s in journey.steps_of(p) if s.block_index == 0)
+
+
 def enrol(
     session: Session,
     link: Link,
-    external_id: str | None,
+    external_id: str | Visit | None,
     user_agent: str | None,
     stale_after_s: float,
     current: ProtocolVersion | None = None,
+    salt: bytes | None = None,
 ) -> tuple[Participant, bool]:
     """The participant this link visit belongs to, created (and assigned) if new; returns (p, created).
 
-    Raises JourneyError(BAD_LINK) when the protocol requires a recruiting-site id and none was given,
-    and JourneyError(NOT_RUNNING) for a newcomer on a link of a study this server no longer runs.
+    Raises JourneyError(BAD_LINK) when the protocol requires a recruiting-site id and none was given
+    (missing, empty or an unfilled placeholder), and JourneyError(NOT_RUNNING) for a newcomer on a
+    link of a study this server no longer runs. With ``salt``, participants are found (and stored)
+    by the salted hash of their id too, so a decliner whose id was dropped is recognised.
     """
+    visit = external_id if isinstance(external_id, Visit) else Visit(external_id=external_id)
     if link.kind == "single":
         existing = session.scalars(
             select(Participant).where(Participant.link_id == link.id).order_by(Participant.id).limit(1)
         ).first()
         if existing is not None:
             return existing, False
-    external_id = (external_id or "").strip() or None
-    if external_id is not None and len(external_id) > 200:
-        raise journey.JourneyError(journey.ErrorKind.BAD_LINK, "the participant id in the link is longer than 200 characters")
     own = session.get(ProtocolVersion, link.protocol_version_id)
     assert own is not None
-    if link.kind == "open" and external_id is not None:
+    given = (visit.external_id or "").strip()
+    ext = real_id(given)
+    for what, value in (("participant", ext), ("study", visit.study_id), ("session", visit.session_id)):
+        if value is not None and len(value) > 200:
+            raise journey.JourneyError(journey.ErrorKind.BAD_LINK, f"the {what} id in the link is longer than 200 characters")
+    hashed = pseudonym(salt, ext) if salt is not None and ext is not None else None
+    if link.kind == "open" and ext is not None:
+        match = Participant.external_id == ext
+        if hashed is not None:
+            match = or_(match, Participant.external_id_hash == hashed)
         stmt = (
             select(Participant)
             .join(ProtocolVersion, Participant.protocol_version_id == ProtocolVersion.id)
-            .where(Participant.external_id == external_id, ProtocolVersion.name == own.name)
+            .where(match, ProtocolVersion.name == own.name)
             .order_by(Participant.id)
             .limit(1)
         )
@@ -113,16 +185,33 @@ def enrol(
             journey.ErrorKind.NOT_RUNNING, f"This link belongs to the study '{version.name}', which is not running on this server."
         )
     protocol = protocol_from_snapshot(version.snapshot)
-    if link.kind == "open" and external_id is None and protocol.require_participant_id:
+    param = protocol.participant_id_param
+    if link.kind == "open" and ext is None and param and (protocol.require_participant_id or given):
+        what = ("is missing from the address, or empty" if not given
+                else f"is the recruiting site's placeholder {given!r}, not filled in")
         raise journey.JourneyError(
             journey.ErrorKind.BAD_LINK,
-            f"This study link must be opened from the recruiting site: the "
-            f"'{protocol.participant_id_param}' parameter is missing from the address.",
+            f"This study link must be opened from the recruiting site (for example Prolific), which fills in "
+            f"your participant id: the '{param}' parameter {what}. Nobody was enrolled. Please go back to the "
+            f"recruiting site and open the study from there.",
         )
-    a = assign(session, protocol, stale_after_s)
+    test_kind = "preview" if link.kind == "preview" else visit.test_kind
+    if link.kind == "preview":
+        try:
+            a = _preview_assignment(protocol, link.condition_id)
+        except KeyError:
+            raise journey.JourneyError(journey.ErrorKind.NOT_RUNNING,
+                                       f"This preview link is for condition {link.condition_id!r}, which this "
+                                       "protocol version does not have.") from None
+    else:
+        a = assign(session, protocol, stale_after_s, test=test_kind is not None)
     p = Participant(
         token=new_token(),
-        external_id=external_id,
+        external_id=ext,
+        external_id_hash=hashed,
+        study_id=real_id(visit.study_id),
+        session_id=real_id(visit.session_id),
+        test_kind=test_kind,
         link_id=link.id,
         protocol_version_id=version.id,
         order_index=a.order_index,
@@ -135,7 +224,7 @@ def enrol(
     )
     p.protocol_version = version
     session.add(p)
-    journey.enter(session, p)
+    journey.enter(session, p, _first_block_step(p) if link.kind == "preview" and link.condition_id else 0)
     if link.kind == "single":
         link.used_at = datetime.now(UTC)
     return p, True

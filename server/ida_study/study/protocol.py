@@ -129,6 +129,26 @@ class InputConfig(_Strict):
     max_latency_ms: float | None = Field(default=None, gt=0, le=10_000)
 
 
+class DeviceGate(_Strict):
+    """What the participant's device must be, checked before consent (study/device.py).
+
+    A refused participant sees ``message`` (or one saying why) and holds no order slot."""
+
+    refuse_phones: bool = True  # a phone (the browser says it is mobile, or a small touch screen)
+    refuse_touch_only: bool = True  # a touch screen without a mouse or trackpad (tablets)
+    min_width: int = Field(default=800, ge=0, le=10_000)  # the browser window's inner size, CSS pixels
+    min_height: int = Field(default=500, ge=0, le=10_000)
+    message: str | None = Field(default=None, max_length=2000)  # Markdown shown to refused participants
+
+
+class Limits(_Strict):
+    """An optional maximum study duration: a warning ``warn_minutes`` before it, then the study ends
+    (status ``expired``; the data so far is kept)."""
+
+    max_minutes: float = Field(gt=0, le=24 * 60)
+    warn_minutes: float = Field(default=5, ge=0, le=24 * 60)
+
+
 class Questionnaire(_Strict):
     """A questionnaire of a protocol without ``flow:`` (``questionnaires.block`` / ``.final``)."""
 
@@ -159,6 +179,10 @@ class Texts(_Strict):
     instructions: str | None = Field(default=None, min_length=1)  # Markdown
     declined: str = "You chose not to take part. Nothing else about you was stored. You may close this page."
     excluded: str = "This session has ended. Thank you for your time."
+    withdraw: str = "Withdraw from the study"  # the link on every page
+    withdrawn: str = "You have withdrawn from the study. Thank you for your time. You may close this page."
+    expired: str = ("The time for this study is up, so it has ended. Thank you for your time. "
+                    "You may close this page.")
 
 
 # Top-level keys of a protocol without ``flow:`` whose content a flow holds in its pages.
@@ -181,8 +205,18 @@ class Protocol(_Strict):
     episodes_per_block: int = Field(default=5, ge=1, le=1000)
     counterbalancing: Literal["williams", "full", "fixed"] = "williams"
     fixed_order: list[str] | None = None  # condition ids, for counterbalancing: fixed
-    participant_id_param: str | None = Field(default="PROLIFIC_PID", pattern=r"^[A-Za-z0-9_]+$")
-    require_participant_id: bool = False  # open link refuses visitors without the parameter
+    # The recruiting site's ids in the open link's URL (Prolific's names by default). Without
+    # participant_id_param the open link enrols anonymous visitors, each with a fresh id.
+    participant_id_param: str | None = Field(default=None, pattern=r"^[A-Za-z0-9_]+$")
+    study_id_param: str | None = Field(default="STUDY_ID", pattern=r"^[A-Za-z0-9_]+$")
+    session_id_param: str | None = Field(default="SESSION_ID", pattern=r"^[A-Za-z0-9_]+$")
+    # With participant_id_param: the open link refuses visitors without a real id (missing, empty or
+    # the site's unfilled placeholder); false lets them in anonymously too (a lab and an online study).
+    require_participant_id: bool = True
+    device: DeviceGate | None = DeviceGate()  # null: no device check
+    # What a participant's withdrawal does to their data: delete it, or keep it flagged as withdrawn.
+    withdrawal: Literal["delete", "keep"] = "delete"
+    limits: Limits | None = None
     texts: Texts = Texts()
     input: InputConfig = InputConfig()
     # The pages in order (docs/protocols.md). Without it, the flow is derived from the keys below.

@@ -22,7 +22,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from ida_study.app.config import Settings
 from ida_study.app.db import init_db, session_factory, transaction
 from ida_study.app.models import ProtocolVersion
-from ida_study.study.links import open_link_for
+from ida_study.study.links import open_link_for, preview_links_for
+from ida_study.study.privacy import load_salt
 from ida_study.study.protocol import Protocol, load_protocol
 
 
@@ -38,6 +39,8 @@ class StudyContext:
     admin_token: str
     admin_token_created: bool = False
     admin_token_file: Path | None = None
+    # The salt of the recruiting-site ids' hashes (study/privacy.py), kept beside the database.
+    salt: bytes = field(default_factory=lambda: secrets.token_hex(32).encode())
     # Held while choosing an order and inserting the participant, so simultaneous arrivals
     # each see the others' assignments.
     assign_lock: threading.Lock = field(default_factory=threading.Lock)
@@ -116,7 +119,10 @@ def open_study(settings: Settings, engine: Engine) -> StudyContext:
         open_link_for(session, version)
         version_id = version.id
     token, created, path = ensure_admin_token(settings)
+    memory = make_url(settings.db).get_backend_name() == "sqlite" and make_url(settings.db).database in (None, "", ":memory:")
+    salt = secrets.token_hex(32).encode() if memory else load_salt(settings.db)
     return StudyContext(
+        salt=salt,
         settings=settings,
         engine=engine,
         sessions=factory,
@@ -133,13 +139,17 @@ def startup_message(study: StudyContext, base_url: str) -> str:
     with study.sessions() as session:
         version = study.current_version(session)
         link = open_link_for(session, version)
+        preview = preview_links_for(session, version, study.protocol)[None]
         session.commit()
         from ida_study.study.links import link_path
 
         open_path = link_path(link, study.protocol)
+        preview_path = link_path(preview, study.protocol)
     lines = [
         f"protocol: {study.protocol.name} version {study.protocol.version} (sha256 {version.content_hash[:12]})",
         f"open participant link: {base_url}{open_path}",
+        f"preview link (a test participant at each visit, outside counterbalancing; one condition's previews: "
+        f"on the dashboard): {base_url}{preview_path}",
         f"admin dashboard: {base_url}/admin",
     ]
     if study.admin_token_created:

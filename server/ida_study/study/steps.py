@@ -22,7 +22,11 @@ from ida_study.study.protocol import Protocol, protocol_from_snapshot
 CONSENT, TEXT, QUESTIONNAIRE, INPUT_CHECK, PRACTICE, BLOCK, COMPLETED = (
     "consent", "text", "questionnaire", "input_check", "practice", "block", "completed")
 DECLINED, EXCLUDED = "declined", "excluded"
-TERMINAL = (COMPLETED, DECLINED, EXCLUDED)
+# Ends off the sequence (study/journey.py): refused by the device gate, withdrawn by the participant,
+# past the protocol's maximum duration, data deleted by the admin.
+SCREENED_OUT, WITHDRAWN, EXPIRED, DELETED = "screened_out", "withdrawn", "expired", "deleted"
+OFF_SEQUENCE = (DECLINED, EXCLUDED, SCREENED_OUT, WITHDRAWN, EXPIRED, DELETED)
+TERMINAL = (COMPLETED, *OFF_SEQUENCE)
 GAME_STATES = (PRACTICE, BLOCK)
 
 

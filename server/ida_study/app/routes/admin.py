@@ -10,8 +10,11 @@ login form (the dashboard). Missing credentials → 401, wrong ones → 403.
     GET  /api/admin/participants/{id}             one participant's transitions, blocks, episodes, answers
     GET  /api/admin/versions/{id}                 one protocol version's full text
     POST /api/admin/participants/{id}/exclude     {"reason": "..."}
+    POST /api/admin/participants/{id}/test        {"test": true|false}: mark as a test participant, or real
+    POST /api/admin/participants/{id}/delete      {"confirm": true}: delete their data (an audit row remains)
     POST /api/admin/links                         {"n": 10, "note": "..."} → new single-use links
     GET  /api/admin/export.zip                    every table as CSV + protocol snapshots
+                                                  (?include_test=1 keeps tests, ?with_ids=1 the recruiting ids)
 """
 
 from __future__ import annotations
@@ -46,11 +49,11 @@ from ida_study.app.models import (
     Transition,
 )
 from ida_study.app.routes.errors import http_status
-from ida_study.export import export_zip
+from ida_study.export import ExportOptions, export_zip
 from ida_study.study import journey
 from ida_study.study.assignment import _as_utc
 from ida_study.study.counterbalance import block_sequence, order_table
-from ida_study.study.links import create_single_links, link_path, open_link_for
+from ida_study.study.links import create_single_links, link_path, open_link_for, preview_links_for
 from ida_study.study.setup import StudyContext
 
 router = APIRouter()
@@ -163,11 +166,14 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
         if not is_practice:
             outcomes[pid][outcome] += n
     stale_cutoff = now - timedelta(seconds=study.settings.stale_after_s)
+    flags = participant_flags(session, participants)
     out = []
     for p in participants:
         row: dict[str, Any] = {
             "id": p.id,
             "external_id": p.external_id,
+            "test_kind": p.test_kind,  # preview | bot | admin; None: a real participant
+            "flags": flags.get(p.id, []),
             "state": p.state,
             "page": journey.page_label(p),  # e.g. "4/12 questionnaire block[1]"
             "status": p.status,
@@ -192,6 +198,36 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
                 "episodes_done": per_block[(p.id, spec.kind, spec.block_index)], "n_episodes": spec.n_episodes,
             }
         out.append(row)
+    return out
+
+
+def participant_flags(session, participants: list[Participant]) -> dict[int, list[str]]:
+    """Data-quality flags for the dashboard, per participant: attention checks failed, tab hidden or
+    window unfocused during test episodes, test episodes without input, slow round trips (p95 over
+    150 ms), the device refused, withdrawn. The thresholds are the ones docs/analysis.md suggests."""
+    from ida_study.quality import participant_quality
+
+    out: dict[int, list[str]] = defaultdict(list)
+    if not participants:
+        return out
+    q = participant_quality(session.connection())
+    failed = dict(session.execute(select(Answer.participant_id, func.count())
+                                  .where(Answer.attention_passed.is_(False)).group_by(Answer.participant_id)).all())
+    for row in q.itertuples():
+        pid = int(row.participant_id)
+        if failed.get(pid):
+            out[pid].append(f"attention failed ×{failed[pid]}")
+        if row.hidden_s > 0:
+            out[pid].append(f"hidden {row.hidden_s:.0f} s")
+        if row.unfocused_s > 0:
+            out[pid].append(f"unfocused {row.unfocused_s:.0f} s")
+        if row.no_input_episodes > 0:
+            out[pid].append(f"no input ×{row.no_input_episodes}")
+        if row.rtt_p95_ms == row.rtt_p95_ms and row.rtt_p95_ms > 150:
+            out[pid].append(f"rtt p95 {row.rtt_p95_ms:.0f} ms")
+    for p in participants:
+        if p.screened_reason:
+            out[p.id].append(f"device: {p.screened_reason}")
     return out
 
 
@@ -223,13 +259,19 @@ def overview(request: Request) -> JSONResponse:
                 "id": link.id, "url": base + link_path(link, protocol), "note": link.note,
                 "created_at": _iso(link.created_at), "used_at": _iso(link.used_at), "participant_id": used_by.get(link.id),
             })
+        previews = preview_links_for(session, current, protocol)
+        session.commit()
+        preview = [{"condition_id": cid, "label": None if cid is None else protocol.condition(cid).label,
+                    "url": base + link_path(link, protocol)}
+                   for cid, link in previews.items() if cid is None or cid in {c.id for c in protocol.conditions}]
         participants = _participant_rows(session, study, now)
     table = order_table(protocol)
     label = {c.id: c.label for c in protocol.conditions}
     orders = []
     for i, order in enumerate(table):
         seq = block_sequence(order, protocol.blocks_per_condition, protocol.block_repeat)
-        mine = [p for p in participants if p["condition_order"] == seq and p["status"] in ("active", "completed", "abandoned")]
+        mine = [p for p in participants if p["condition_order"] == seq and p["test_kind"] is None
+                and p["status"] in ("active", "completed", "abandoned")]
         completed = sum(p["status"] == "completed" for p in mine)
         active = sum(p["status"] == "active" and not p["stale"] for p in mine)
         orders.append({
@@ -237,7 +279,9 @@ def overview(request: Request) -> JSONResponse:
             "completed": completed, "active": active, "stale": len(mine) - completed - active,
             "filled": completed + active,
         })
-    status_counts = Counter(p["status"] for p in participants)
+    status_counts = Counter(p["status"] for p in participants if p["test_kind"] is None)
+    if any(p["test_kind"] for p in participants):
+        status_counts["test"] = sum(p["test_kind"] is not None for p in participants)
     return JSONResponse({
         "now": now.isoformat(),
         "protocol": {
@@ -249,7 +293,8 @@ def overview(request: Request) -> JSONResponse:
             "flow": [{"kind": page.kind, "id": page.id} for page in protocol.pages],
         },
         "versions": versions,
-        "links": {"open": base + link_path(open_link, protocol), "open_token": open_link.token, "single": singles},
+        "links": {"open": base + link_path(open_link, protocol), "open_token": open_link.token, "single": singles,
+                  "preview": preview},
         "orders": orders,
         "participants": participants,
         "status_counts": dict(status_counts),
@@ -281,7 +326,9 @@ def participant_detail(participant_id: int, request: Request) -> JSONResponse:
             for a in session.scalars(select(Answer).where(Answer.participant_id == p.id).order_by(Answer.id))
         ]
         return JSONResponse({
-            "id": p.id, "external_id": p.external_id, "state": p.state, "status": p.status,
+            "id": p.id, "external_id": p.external_id, "study_id": p.study_id, "session_id": p.session_id,
+            "test_kind": p.test_kind, "device": p.device, "screened_reason": p.screened_reason,
+            "state": p.state, "status": p.status,
             "condition_order": p.condition_order, "order_index": p.order_index, "seed": p.seed,
             "protocol_version_id": p.protocol_version_id, "transitions": transitions, "episodes": episodes,
             "answers": answers, "excluded_reason": p.excluded_reason, "completion_code": p.completion_code,
@@ -338,6 +385,67 @@ def exclude(participant_id: int, request: Request, payload: Annotated[Any, Body(
         return JSONResponse({"ok": True, "id": p.id, "status": p.status, "excluded_reason": p.excluded_reason})
 
 
+class TestIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    test: bool
+
+
+class DeleteIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    confirm: bool
+
+
+@router.post("/api/admin/participants/{participant_id}/test", dependencies=[Depends(require_admin)])
+def mark_test(participant_id: int, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
+    """Mark a participant as a test (kind "admin"; left out of analysis, export and the balance) or
+    as real again (a preview stays a preview: it never had a balanced order)."""
+    body = _parse(payload, TestIn)
+    if isinstance(body, JSONResponse):
+        return body
+    study = _study(request)
+    with study.sessions() as session:
+        p = session.get(Participant, participant_id)
+        if p is None:
+            return JSONResponse({"error": f"no participant with id {participant_id}"}, status_code=404)
+        if p.test_kind == "preview" and not body.test:
+            return JSONResponse({"error": "a preview participant cannot become real: it never had a balanced order",
+                                 "kind": "conflict"}, status_code=409)
+        before = p.test_kind
+        p.test_kind = (p.test_kind or "admin") if body.test else None
+        if before != p.test_kind:
+            session.add(Transition(participant_id=p.id, from_state=p.state, to_state=p.state, page_index=p.page_index,
+                                   page_id=p.page_id, detail={"test_kind": p.test_kind, "was": before, "by": "admin"}))
+        session.commit()
+        return JSONResponse({"ok": True, "id": p.id, "test_kind": p.test_kind})
+
+
+@router.post("/api/admin/participants/{participant_id}/delete", dependencies=[Depends(require_admin)])
+def delete_data(participant_id: int, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
+    """Delete one participant's data (e.g. at their request by email): every row they produced and
+    their ids; a stripped row (status deleted) and an audit row without personal data remain."""
+    from ida_study.study.privacy import delete_participant_data
+
+    body = _parse(payload, DeleteIn)
+    if isinstance(body, JSONResponse):
+        return body
+    if not body.confirm:
+        return JSONResponse({"error": "confirm must be true to delete a participant's data"}, status_code=422)
+    study = _study(request)
+    with study.sessions() as session:
+        p = session.get(Participant, participant_id)
+        if p is None:
+            return JSONResponse({"error": f"no participant with id {participant_id}"}, status_code=404)
+        token = p.token
+    with study.participant_lock(token), study.sessions() as session:
+        p = session.get(Participant, participant_id)
+        if p.status == "deleted":
+            return JSONResponse({"error": f"participant {participant_id}'s data is deleted already", "kind": "conflict"},
+                                status_code=409)
+        rows = delete_participant_data(session, p, by="admin", reason="admin request")
+        session.commit()
+        return JSONResponse({"ok": True, "id": participant_id, "status": p.status, "rows_deleted": rows})
+
+
 @router.post("/api/admin/links", dependencies=[Depends(require_admin)])
 def new_links(request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
     body = _parse(payload, LinksIn)
@@ -359,12 +467,16 @@ def download_export(request: Request) -> Response:
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     path = tmp / f"ida-study-export-{stamp}.zip"
     url = study.engine.url
+    include_test = request.query_params.get("include_test") == "1"
+    with_ids = request.query_params.get("with_ids") == "1"
     if url.get_backend_name() == "sqlite" and url.database in (None, "", ":memory:"):
-        export_zip(study.engine, path)  # an in-memory database is only visible in this process
+        # an in-memory database is only visible in this process
+        export_zip(study.engine, path, ExportOptions(include_test=include_test, with_ids=with_ids, salt=study.salt))
     else:
         # A separate process, so a long export never competes with the game's tick loop for the GIL.
         env = {**os.environ, "IDA_STUDY_DB": url.render_as_string(hide_password=False)}
-        done = subprocess.run([sys.executable, "-m", "ida_study.cli", "export", "--out", str(path), "--zip"],
+        flags = ["--include-test"] * include_test + ["--with-ids"] * with_ids
+        done = subprocess.run([sys.executable, "-m", "ida_study.cli", "export", "--out", str(path), "--zip", *flags],
                               env=env, capture_output=True, text=True, timeout=3600)
         if done.returncode != 0:
             shutil.rmtree(tmp, ignore_errors=True)

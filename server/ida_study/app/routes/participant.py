@@ -8,6 +8,9 @@
     POST /api/p/{token}/answers       {"page": i, "answers": [...], "timeout_happened": bool}
     PUT  /api/p/{token}/draft         {"page": i, "answers": {item id: answer so far}}
     POST /api/p/{token}/heartbeat     the page is still open (sent every minute)
+    POST /api/p/{token}/device        the device gate: what the browser is (before consent)
+    POST /api/p/{token}/withdraw      {"confirm": true}: withdraw from the study (data deleted or kept)
+    POST /api/p/{token}/quality       data-quality signals: hidden / unfocused stretches, round trips
 
 Errors are the journey's kinds (study/errors.py) mapped to HTTP by app/routes/errors.py.
 
@@ -17,8 +20,8 @@ Unknown tokens get a plain HTML page with 404 (JSON {"error": ...} under /api).
 from __future__ import annotations
 
 import html
-from datetime import UTC, datetime
-from typing import Any
+from datetime import UTC, datetime, timedelta
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Request
 from fastapi.exceptions import RequestValidationError
@@ -28,11 +31,14 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import Link, Participant
+from ida_study.app.models import Link, Participant, QualityEvent
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.study import journey
 from ida_study.study import questionnaire as qn
-from ida_study.study.links import enrol
+from ida_study.study.assignment import assign
+from ida_study.study.device import DeviceReport
+from ida_study.study.links import TEST_PARAM, Visit, enrol
+from ida_study.study.privacy import real_id
 from ida_study.study.setup import StudyContext
 
 
@@ -93,25 +99,31 @@ def open_link(link_token: str, request: Request) -> Response:
         if link is None:
             return html_page(404, "Link not found", "This study link does not exist. Please check the address you were given.")
         protocol = study.protocol
+        q = request.query_params
         param = protocol.participant_id_param
-        external_id = request.query_params.get(param) if param else None
+        raw_id = q.get(param) if param else None
+        visit = Visit(external_id=raw_id,
+                      study_id=q.get(protocol.study_id_param) if protocol.study_id_param else None,
+                      session_id=q.get(protocol.session_id_param) if protocol.session_id_param else None,
+                      test_kind="bot" if q.get(TEST_PARAM) == "bot" else None)
+        anonymous = link.kind == "open" and real_id(raw_id) is None and not (raw_id or "").strip()
         cookie_name = COOKIE_PREFIX + link.token[:16]
-        if link.kind == "open" and not external_id:
+        if anonymous:
             remembered = request.cookies.get(cookie_name)
             if remembered and (p := _participant(session, remembered)) is not None:
                 return RedirectResponse(f"/p/{p.token}", status_code=303)
         try:
             with study.assign_lock:
                 p, _created = enrol(
-                    session, link, external_id, request.headers.get("user-agent"),
-                    study.settings.stale_after_s, study.current_version(session),
+                    session, link, visit, request.headers.get("user-agent"),
+                    study.settings.stale_after_s, study.current_version(session), salt=study.salt,
                 )
                 session.commit()
         except journey.JourneyError as exc:
             session.rollback()
             return html_page(http_status(exc.kind), "Cannot start the study", exc.message)
         response = RedirectResponse(f"/p/{p.token}", status_code=303)
-        if link.kind == "open" and not external_id:
+        if anonymous:
             response.set_cookie(cookie_name, p.token, max_age=30 * 86400, httponly=True, samesite="lax")
         return response
 
@@ -140,6 +152,8 @@ def _with_participant(request: Request, token: str, action) -> JSONResponse:
         if p is None:
             return _api_error(404, f"no participant with token {token!r}")
         journey.resume(session, p)
+        if journey.check_expiry(session, p):
+            session.commit()
         try:
             extra = action(session, p)
         except journey.JourneyError as exc:
@@ -164,6 +178,7 @@ def get_state(token: str, request: Request) -> JSONResponse:
         if p is None:
             return _api_error(404, f"no participant with token {token!r}")
         resumed = journey.resume(session, p)
+        resumed = journey.check_expiry(session, p) or resumed
         view = journey.state_view(session, p)
         if p.status == "active":
             _touch(p)
@@ -273,3 +288,86 @@ def put_draft(token: str, body: DraftIn, request: Request) -> JSONResponse:
         return {}
 
     return _with_participant(request, token, action)
+
+
+class DeviceIn(DeviceReport):
+    """What the page measured for the device gate (study/device.py)."""
+
+
+@router.post("/api/p/{token}/device", response_model=ViewOut, responses=ERRORS)
+def post_device(token: str, body: DeviceIn, request: Request) -> JSONResponse:
+    """The device gate before consent: a refused device ends in screened_out (with the reason; no
+    order slot); a window too small may be enlarged and checked again."""
+    study = _study(request)
+
+    def reassign(session: Session, p: Participant) -> None:
+        a = assign(session, journey.protocol_of(p), study.settings.stale_after_s, test=p.test_kind is not None)
+        p.order_index, p.condition_order, p.seed = a.order_index, a.condition_order, a.seed
+
+    def action(session: Session, p: Participant) -> dict:
+        ok = journey.check_device(session, p, body, reassign if p.test_kind != "preview" else None)
+        return {"device_ok": ok}
+
+    with study.assign_lock:  # a reinstated participant is assigned afresh
+        return _with_participant(request, token, action)
+
+
+class WithdrawIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    confirm: bool  # must be true: the page asks first
+
+
+@router.post("/api/p/{token}/withdraw", response_model=ViewOut, responses=ERRORS)
+def post_withdraw(token: str, body: WithdrawIn, request: Request) -> JSONResponse:
+    """Withdraw from the study, from any page: the protocol's ``withdrawal`` says whether the data is
+    deleted (an audit row without personal data remains) or kept and flagged."""
+    if not body.confirm:
+        return _api_error(422, "confirm must be true to withdraw", {"kind": journey.ErrorKind.INVALID})
+
+    def action(session: Session, p: Participant) -> dict:
+        return {"data": journey.withdraw(session, p)}
+
+    return _with_participant(request, token, action)
+
+
+class SpanIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: str = Field(pattern=r"^(hidden|blur)$")  # tab hidden, or window unfocused
+    seconds: float = Field(ge=0, le=86_400)
+    ended_ms_ago: float = Field(default=0, ge=0, le=86_400_000)  # 0: it ended as the report was sent
+
+
+class QualityIn(BaseModel):
+    """Signals the page measured since its last report (web/quality.js); times are durations, so
+    the browser's clock never matters: the server dates them by its own."""
+
+    model_config = ConfigDict(extra="forbid")
+    spans: list[SpanIn] = Field(default=[], max_length=500)
+    rtt_ms: list[Annotated[float, Field(ge=0, le=60_000)]] = Field(default=[], max_length=500)
+    clock_offset_ms: Annotated[float, Field(ge=-1e12, le=1e12)] | None = None  # server minus page clock
+
+
+@router.post("/api/p/{token}/quality", responses={404: {"model": ErrorOut}})
+def post_quality(token: str, body: QualityIn, request: Request) -> JSONResponse:
+    """Store data-quality signals (docs/export.md: quality_events); ignored once the study has ended."""
+    study = _study(request)
+    now = datetime.now(UTC)
+    with study.participant_lock(token), study.sessions() as session:
+        p = _participant(session, token)
+        if p is None:
+            return _api_error(404, f"no participant with token {token!r}")
+        if p.state in journey.TERMINAL and p.state != journey.COMPLETED:
+            return JSONResponse({"ok": True, "stored": 0})
+        rows = []
+        for span in body.spans:
+            ended = now - timedelta(milliseconds=span.ended_ms_ago)
+            rows.append(QualityEvent(participant_id=p.id, kind=span.kind, page_index=p.page_index,
+                                     started_at=ended - timedelta(seconds=span.seconds), ended_at=ended))
+        rows += [QualityEvent(participant_id=p.id, kind="rtt", page_index=p.page_index, started_at=now, value_ms=v)
+                 for v in body.rtt_ms]
+        if body.clock_offset_ms is not None:
+            rows.append(QualityEvent(participant_id=p.id, kind="clock_offset", page_index=p.page_index,
+                                     started_at=now, value_ms=body.clock_offset_ms))
+        session.add_all(rows)
+        session.commit()
+        return JSONResponse({"ok": True, "stored": len(rows)})

@@ -1,0 +1,121 @@
+"""Data-quality signals per episode and per participant, from the stored rows (docs/export.md).
+
+Per episode: seconds the tab was hidden (``hidden_s``) and the window unfocused (``unfocused_s``)
+while it ran, from the page's `QualityEvent` spans; how many steps the pilot's own input fired an
+engine (``input_steps``: main engine above 0, or the side engine past its 0.5 dead band) and
+whether any did (``any_input``).
+
+Per participant: the websocket round trip from the page's pings (``rtt_p50_ms``, ``rtt_p95_ms``);
+the input-to-frame latency (``input_latency_p50_ms``, ``input_latency_p95_ms``): for each input,
+the first step that applied it, server time minus the input's page time corrected by the
+measured clock offset, plus half the median round trip for the frame's way back (empty when the
+page measured no clock offset); hidden and unfocused seconds over the test episodes; episodes
+without input; the total duration (enrolment to completion,
+or to the last time seen).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from sqlalchemy import case, func, select
+from sqlalchemy.engine import Connection as DBConnection
+
+from ida_study.app.models import Episode, Participant, QualityEvent, Step
+
+EPISODE_QUALITY = ["hidden_s", "unfocused_s", "input_steps", "any_input"]
+PARTICIPANT_QUALITY = ["duration_s", "rtt_p50_ms", "rtt_p95_ms", "input_latency_p50_ms", "input_latency_p95_ms",
+                       "hidden_s", "unfocused_s", "no_input_episodes"]
+SPAN_COLUMNS = {"hidden": "hidden_s", "blur": "unfocused_s"}
+
+
+def _utc(series: pd.Series) -> pd.Series:
+    return pd.to_datetime(series, utc=True)
+
+
+def _frame(conn: DBConnection, stmt) -> pd.DataFrame:
+    result = conn.execute(stmt)
+    return pd.DataFrame(result.fetchall(), columns=list(result.keys()))
+
+
+def episode_quality(conn: DBConnection, episode_ids: list[int] | None = None) -> pd.DataFrame:
+    """``episode_id`` and EPISODE_QUALITY columns for every episode (or those of ``episode_ids``)."""
+    eps = _frame(conn, select(Episode.id.label("episode_id"), Episode.participant_id, Episode.started_at,
+                              Episode.ended_at))
+    if episode_ids is not None:
+        eps = eps[eps["episode_id"].isin(episode_ids)]
+    fired = case(((Step.pilot_main > 0) | (func.abs(Step.pilot_side) > 0.5), 1), else_=0)
+    inputs = _frame(conn, select(Step.episode_id, func.sum(fired).label("input_steps")).group_by(Step.episode_id))
+    out = eps.merge(inputs, on="episode_id", how="left")
+    out["input_steps"] = out["input_steps"].fillna(0).astype(int)
+    out["any_input"] = out["input_steps"] > 0
+    spans = _frame(conn, select(QualityEvent.participant_id, QualityEvent.kind, QualityEvent.started_at,
+                                QualityEvent.ended_at).where(QualityEvent.kind.in_(tuple(SPAN_COLUMNS))))
+    for col in SPAN_COLUMNS.values():
+        out[col] = 0.0
+    if len(out) and len(spans):
+        start, end = _utc(out["started_at"]), _utc(out["ended_at"].fillna(out["started_at"]))
+        spans["started_at"], spans["ended_at"] = _utc(spans["started_at"]), _utc(spans["ended_at"])
+        for (pid, kind), group in spans.groupby(["participant_id", "kind"]):
+            mine = (out["participant_id"] == pid).to_numpy()
+            if not mine.any():
+                continue
+            e0 = start[mine].to_numpy()[:, None]
+            e1 = end[mine].to_numpy()[:, None]
+            s0 = group["started_at"].to_numpy()[None, :]
+            s1 = group["ended_at"].to_numpy()[None, :]
+            overlap = (np.minimum(e1, s1) - np.maximum(e0, s0)) / np.timedelta64(1, "s")
+            out.loc[mine, SPAN_COLUMNS[kind]] = np.clip(overlap.astype(float), 0, None).sum(axis=1).round(2)
+    return out[["episode_id", *EPISODE_QUALITY]]
+
+
+def _percentiles(values: pd.Series) -> tuple[float, float]:
+    v = values.dropna().to_numpy(dtype=float)
+    if not len(v):
+        return float("nan"), float("nan")
+    return round(float(np.percentile(v, 50)), 1), round(float(np.percentile(v, 95)), 1)
+
+
+def participant_quality(conn: DBConnection, episodes: pd.DataFrame | None = None) -> pd.DataFrame:
+    """``participant_id`` and PARTICIPANT_QUALITY columns for every participant."""
+    parts = _frame(conn, select(Participant.id.label("participant_id"), Participant.created_at,
+                                Participant.completed_at, Participant.last_seen_at))
+    out = parts[["participant_id"]].copy()
+    created = _utc(parts["created_at"])
+    ended = _utc(parts["completed_at"]).fillna(_utc(parts["last_seen_at"]))
+    out["duration_s"] = ((ended - created).dt.total_seconds()).round(1)
+    events = _frame(conn, select(QualityEvent.participant_id, QualityEvent.kind, QualityEvent.value_ms)
+                    .where(QualityEvent.kind.in_(("rtt", "clock_offset"))))
+    rtt = events[events["kind"] == "rtt"].groupby("participant_id")["value_ms"]
+    offset = events[events["kind"] == "clock_offset"].groupby("participant_id")["value_ms"].median()
+    stats = {pid: _percentiles(v) for pid, v in rtt}
+    out["rtt_p50_ms"] = out["participant_id"].map(lambda pid: stats.get(pid, (np.nan, np.nan))[0])
+    out["rtt_p95_ms"] = out["participant_id"].map(lambda pid: stats.get(pid, (np.nan, np.nan))[1])
+    # the first step that applied each input: server time minus the page's time of the input
+    first = (select(Episode.participant_id, Step.input_seq,
+                    func.min(Step.server_ts * 1000.0 - Step.client_ts).label("raw_ms"))
+             .join(Episode, Step.episode_id == Episode.id)
+             .where(Step.input_seq >= 0, Step.client_ts.is_not(None))
+             .group_by(Episode.participant_id, Step.episode_id, Step.input_seq))
+    lat = _frame(conn, first)
+    p50, p95 = {}, {}
+    for pid, group in lat.groupby("participant_id"):
+        if pid not in offset.index:
+            continue  # no clock offset measured: the page's clock cannot be compared with the server's
+        half_rtt = stats.get(pid, (0.0, 0.0))[0] / 2 if pid in stats else 0.0
+        p50[pid], p95[pid] = _percentiles(group["raw_ms"] - offset[pid] + half_rtt)
+    out["input_latency_p50_ms"] = out["participant_id"].map(p50)
+    out["input_latency_p95_ms"] = out["participant_id"].map(p95)
+    eps = episodes
+    if eps is None:
+        eq = episode_quality(conn)
+        meta = _frame(conn, select(Episode.id.label("episode_id"), Episode.participant_id, Episode.is_practice,
+                                   Episode.outcome))
+        eps = meta.merge(eq, on="episode_id")
+    test = eps[~eps["is_practice"].astype(bool) & eps["outcome"].notna() & (eps["outcome"] != "aborted")]
+    sums = test.groupby("participant_id")[["hidden_s", "unfocused_s"]].sum().round(2)
+    out = out.merge(sums, on="participant_id", how="left")
+    out[["hidden_s", "unfocused_s"]] = out[["hidden_s", "unfocused_s"]].fillna(0.0)
+    no_input = test.assign(none=~test["any_input"].astype(bool)).groupby("participant_id")["none"].sum()
+    out["no_input_episodes"] = out["participant_id"].map(no_input).fillna(0).astype(int)
+    return out[["participant_id", *PARTICIPANT_QUALITY]]
