@@ -35,8 +35,9 @@ blocks_per_condition: 1
 episodes_per_block: 10
 counterbalancing: williams
 
+# The open link takes the recruiting site's ids (Prolific's names); without a real PROLIFIC_PID
+# (missing, or the placeholder left unfilled) it enrols nobody. STUDY_ID and SESSION_ID are stored too.
 participant_id_param: PROLIFIC_PID
-require_participant_id: false
 
 input:
   devices: [keyboard, gamepad]

@@ -60,6 +60,17 @@ function render(o) {
       cell(new Date(v.created_at).toLocaleString()), cell(v.participants, "num")];
   }));
   if (document.activeElement !== $("#open-link")) $("#open-link").value = o.links.open;
+  // Preview links: a fresh test participant at each visit (never in the balance or the analysis)
+  const previews = o.links.preview || [];
+  $("#preview-links").replaceChildren(...previews.map((l) => {
+    const li = document.createElement("li");
+    const a = document.createElement("a");
+    a.href = l.url; a.target = "_blank"; a.rel = "noopener";
+    a.textContent = l.condition_id === null ? "Whole flow" : `Assistant ${l.label} only (${l.condition_id})`;
+    a.dataset.condition = l.condition_id ?? "";
+    li.append(a);
+    return li;
+  }));
   fill($("#single-links tbody"), o.links.single.slice(0, 50).map((l) => [cell(l.url, "mono"), cell(l.note || ""),
     cell(l.participant_id ? `#${l.participant_id}` : "unused")]));
   fill($("#orders tbody"), o.orders.map((r) => [cell(r.order_index), cell(r.labels.join(" → ")), cell(r.completed, "num"),
@@ -73,7 +84,12 @@ function render(o) {
     const block = q.block ? `${q.block.kind === "practice" ? "practice" : `${q.block.index + 1}/${q.n_blocks}`} ${q.block.label} (${q.block.condition_id})` : "";
     const eps = q.block ? `${q.block.episodes_done}/${q.block.n_episodes}` : "";
     const outs = Object.entries(q.outcomes).map(([k, v]) => `${k} ${v}`).join(", ");
-    const tr = [cell(id), cell(q.external_id || ""), cell(pill(q.stale ? "stale" : q.status, statusKind)),
+    const status = document.createElement("span");
+    status.append(pill(q.stale ? "stale" : q.status, statusKind));
+    if (q.test_kind) { status.append(" "); status.append(pill(`test: ${q.test_kind}`, "test")); }
+    const flags = document.createElement("span");
+    for (const f of q.flags || []) { flags.append(pill(f, "warn")); flags.append(" "); }
+    const tr = [cell(id), cell(q.external_id || ""), cell(status), cell(flags),
       cell(q.page || q.state), cell(block), cell(eps, "num"), cell(outs),
       cell(q.connected ? pill("connected", "ok") : pill("no", "")), cell(ago(q.last_seen_at, o.now)), cell(q.order_index, "num")];
     return tr;
@@ -92,7 +108,8 @@ async function showDetail(id) {
   const d = await getJSON(`/api/admin/participants/${id}`);
   $("#detail-panel").classList.remove("hidden");
   $("#detail-id").textContent = `participant #${id}`;
-  const lines = [`order ${d.order_index}: ${d.condition_order.join(" → ")}   seed ${d.seed}   status ${d.status}${d.excluded_reason ? ` (${d.excluded_reason})` : ""}`, "", "transitions:"];
+  const lines = [`order ${d.order_index}: ${d.condition_order.join(" → ")}   seed ${d.seed}   status ${d.status}${d.excluded_reason ? ` (${d.excluded_reason})` : ""}${d.test_kind ? `   test: ${d.test_kind}` : ""}`,
+    `study id ${d.study_id ?? "—"}   session id ${d.session_id ?? "—"}   device ${d.device ? JSON.stringify(d.device) : "—"}`, "", "transitions:"];
   for (const t of d.transitions) lines.push(`  ${t.at}  ${t.from ?? "—"} → ${t.to}${t.block_index !== null ? ` [block ${t.block_index}]` : ""}${t.detail ? `  ${JSON.stringify(t.detail)}` : ""}`);
   lines.push("", `episodes (${d.episodes.length}):`);
   for (const e of d.episodes) lines.push(`  #${e.id} ${e.is_practice ? "practice" : e.condition_id} ep ${e.index_in_block}: ${e.outcome ?? "running"}, ${e.steps} steps, ${e.interventions} interventions`);
@@ -129,6 +146,30 @@ $("#exclude-form").addEventListener("submit", async (e) => {
     $("#exclude-message").textContent = `Participant #${r.id} excluded.`;
     $("#exclude-reason").value = "";
   } catch (err) { $("#exclude-message").textContent = err.message; }
+});
+
+async function participantAction(form, path, body, done) {
+  const id = Number($(`#${form}-id`).value);
+  try {
+    const r = await getJSON(`/api/admin/participants/${id}/${path}`, { method: "POST", headers: { "Content-Type": "application/json" },
+      body: JSON.stringify(body) });
+    $(`#${form}-message`).textContent = done(r);
+  } catch (err) { $(`#${form}-message`).textContent = err.message; }
+}
+
+$("#test-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  const test = e.submitter ? e.submitter.value === "test" : true;
+  participantAction("test", "test", { test }, (r) => `Participant #${r.id} is ${r.test_kind ? `a test (${r.test_kind})` : "a real participant"}.`);
+});
+
+$("#delete-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  if (!$("#delete-confirm").checked) { $("#delete-message").textContent = "Tick the box to confirm: this cannot be undone."; return; }
+  participantAction("delete", "delete", { confirm: true }, (r) => {
+    $("#delete-confirm").checked = false;
+    return `Participant #${r.id}: data deleted (${Object.entries(r.rows_deleted).map(([k, v]) => `${v} ${k}`).join(", ")}).`;
+  });
 });
 
 poll();

@@ -44,6 +44,12 @@ function hideNotice() { noticeEl.classList.add("hidden"); }
 async function load() {
   const { status, data } = await api("GET", "/state");
   if (status !== 200) return renderError(data.error || "This session could not be loaded.");
+  if (new URLSearchParams(location.search).get("withdraw") === "1") {
+    history.replaceState(null, "", location.pathname);  // asked from a game page, which is closed now
+    render(data);
+    if (withdrawInfo) renderWithdrawConfirm();
+    return;
+  }
   render(data);
 }
 
@@ -127,11 +133,124 @@ function countdown(view, onEnd) {
   return { box, start };
 }
 
+// -- before consent: the device gate ------------------------------------------------------------------
+
+// What this browser is, for the server's device gate (study/device.py decides).
+function deviceReport() {
+  const mq = (q) => window.matchMedia(q).matches;
+  return {
+    width: Math.round(window.innerWidth), height: Math.round(window.innerHeight),
+    screen_width: Math.round(screen.width), screen_height: Math.round(screen.height),
+    max_touch_points: navigator.maxTouchPoints || 0,
+    fine_pointer: mq("(any-pointer: fine)"), hover: mq("(any-hover: hover)"),
+    mobile: navigator.userAgentData ? Boolean(navigator.userAgentData.mobile) : null,
+    user_agent: navigator.userAgent.slice(0, 1000),
+  };
+}
+
+async function checkDevice() {
+  screen("device-check", null, el("p", { id: "device-checking" }, "Checking your browser…"));
+  const { status, data } = await api("POST", "/device", deviceReport());
+  if (data && data.view) return render(data.view);
+  renderError((data && data.error) || `The device check failed (${status}).`);
+}
+
+function renderScreened(view) {
+  const parts = [el("h1", {}, "This study cannot run here"), el("div", { class: "prose", id: "screened-message", html: view.message_html })];
+  if (view.screened && view.screened.retry) {
+    const again = el("button", { class: "primary", id: "device-retry" }, "I have made the window larger: check again");
+    again.addEventListener("click", () => checkDevice());
+    parts.push(el("p", { class: "hint", id: "window-size" }, ""), el("div", { class: "actions" }, again));
+  }
+  screen("screened_out", view, ...parts);
+  const size = document.getElementById("window-size");
+  if (size && view.device_gate) {
+    const show = () => { size.textContent = `Your window now: ${window.innerWidth}×${window.innerHeight} (needed: ${view.device_gate.min_width}×${view.device_gate.min_height}).`; };
+    show();
+    window.addEventListener("resize", show);
+    addCleanup(() => window.removeEventListener("resize", show));
+  }
+}
+
+// -- on every page: withdrawal, the time limit -----------------------------------------------------
+
+const withdrawButton = document.getElementById("withdraw");
+let withdrawInfo = null;
+let currentView = null;
+
+function setWithdraw(view) {
+  withdrawInfo = view.withdraw || null;
+  if (!withdrawButton) return;
+  withdrawButton.classList.toggle("hidden", !withdrawInfo);
+  if (withdrawInfo) withdrawButton.textContent = withdrawInfo.text;
+}
+
+function renderWithdrawConfirm() {
+  const info = withdrawInfo;
+  const back = currentView;
+  const yes = el("button", { class: "danger", id: "withdraw-confirm" }, "Yes, withdraw");
+  const no = el("button", { class: "secondary", id: "withdraw-cancel" }, "No, go back to the study");
+  screen("withdraw", null,
+    el("h1", {}, "Withdraw from the study?"),
+    el("p", {}, "You may stop at any time, without giving a reason."),
+    el("p", { id: "withdraw-data" }, info.data === "delete"
+      ? "If you withdraw, everything recorded about you in this study is deleted."
+      : "If you withdraw, what was recorded so far is kept, marked as withdrawn."),
+    el("div", { class: "actions" }, no, yes));
+  no.addEventListener("click", () => { if (back) render(back); else load(); });
+  const message = el("p", { class: "error", role: "alert" });
+  app.append(message);
+  yes.addEventListener("click", async () => {
+    busy(yes, true); busy(no, true);
+    const { status, data } = await api("POST", "/withdraw", { confirm: true });
+    if (status === 200 && data.view) return render(data.view);
+    busy(yes, false); busy(no, false);
+    message.textContent = (data && data.error) || `Withdrawing failed (${status}); please try again.`;
+  });
+}
+
+const PLAYING = ["practice-playing", "block-playing"];
+if (withdrawButton) {
+  withdrawButton.addEventListener("click", () => {
+    if (!withdrawInfo) return;
+    // a running game is closed first (by reloading without it), so nothing is written after the withdrawal
+    if (PLAYING.includes(app.dataset.screen)) { location.replace(`${location.pathname}?withdraw=1`); return; }
+    renderWithdrawConfirm();
+  });
+}
+
+let limitTimers = [];
+function setTimeLimit(view) {
+  for (const t of limitTimers) clearTimeout(t);
+  limitTimers = [];
+  const banner = document.getElementById("time-limit");
+  if (!banner) return;
+  const limit = view.time_limit;
+  banner.classList.add("hidden");
+  if (!limit) return;
+  const warn = () => {
+    banner.textContent = `About ${Math.max(1, Math.ceil(limit.remaining_seconds / 60 - (performance.now() - shownAt) / 60000))} minute(s) left: the study ends after ${limit.max_minutes} minutes.`;
+    banner.classList.remove("hidden");
+  };
+  const shownAt = performance.now();
+  const untilWarn = (limit.remaining_seconds - limit.warn_seconds) * 1000;
+  if (untilWarn <= 0) warn(); else limitTimers.push(setTimeout(warn, untilWarn));
+  if (limit.warn_seconds > 0) limitTimers.push(setInterval(() => { if (!banner.classList.contains("hidden")) warn(); }, 30000));
+  // at the end, ask the server (it ends the study unless a game page is still running)
+  limitTimers.push(setTimeout(() => { if (!["practice-playing", "block-playing"].includes(app.dataset.screen)) load(); },
+    limit.remaining_seconds * 1000 + 500));
+}
+
 // -- screens ---------------------------------------------------------------------------------------
 
 function render(view) {
   setProgress(view);
+  currentView = view;
+  setWithdraw(view);
+  setTimeLimit(view);
+  if (view.device_gate && view.state !== "screened_out") return checkDevice();
   switch (view.state) {
+    case "screened_out": return renderScreened(view);
     case "consent": return renderConsent(view);
     case "text": return renderText(view);
     case "input_check": return renderInputCheck(view);
@@ -544,10 +663,29 @@ function renderQuestionnaire(view) {
   timer.start();
 }
 
+function copyButton(text) {
+  const button = el("button", { type: "button", class: "secondary small", id: "copy-code" }, "Copy code");
+  button.addEventListener("click", async () => {
+    try {
+      await navigator.clipboard.writeText(text);
+      button.textContent = "Copied ✓";
+    } catch {
+      // no clipboard access (an old browser, or not allowed): select the code for Ctrl+C
+      const code = document.getElementById("completion-code");
+      const range = document.createRange();
+      range.selectNodeContents(code);
+      const sel = window.getSelection();
+      sel.removeAllRanges(); sel.addRange(range);
+      button.textContent = "Selected: press Ctrl+C (⌘C) to copy";
+    }
+  });
+  return button;
+}
+
 function renderCompleted(view) {
   const c = view.completion;
   const parts = [el("h1", {}, "All done"), el("div", { class: "prose", html: c.message_html })];
-  if (c.code) parts.push(el("p", {}, "Your completion code:"), el("p", { class: "code", id: "completion-code" }, c.code));
+  if (c.code) parts.push(el("p", {}, "Your completion code:"), el("p", { class: "code-row" }, el("span", { class: "code", id: "completion-code" }, c.code), " ", copyButton(c.code)));
   if (c.redirect_url) {
     parts.push(el("p", {}, el("a", { href: c.redirect_url, class: "button primary", id: "redirect" }, "Return to the recruiting site")));
     // Only shown now: the server has confirmed every answer before this view exists.
@@ -568,5 +706,11 @@ function renderMessage(view) {
 setInterval(() => {
   fetch(`/api/p/${encodeURIComponent(token)}/heartbeat`, { method: "POST", cache: "no-store" }).catch(() => {});
 }, 60_000);
+
+// Data-quality signals (web/quality.js): hidden tab, unfocused window, round trips.
+import("./quality.js").then((q) => {
+  const wsUrl = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws/input-check/${encodeURIComponent(token)}`;
+  q.startQuality(token, wsUrl);
+}).catch(() => { /* the study works without them */ });
 
 load();

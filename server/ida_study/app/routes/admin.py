@@ -423,6 +423,7 @@ def mark_test(participant_id: int, request: Request, payload: Annotated[Any, Bod
 def delete_data(participant_id: int, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
     """Delete one participant's data (e.g. at their request by email): every row they produced and
     their ids; a stripped row (status deleted) and an audit row without personal data remain."""
+    from ida_study.app.routes.participant import game_writes_settled
     from ida_study.study.privacy import delete_participant_data
 
     body = _parse(payload, DeleteIn)
@@ -441,6 +442,9 @@ def delete_data(participant_id: int, request: Request, payload: Annotated[Any, B
         if p.status == "deleted":
             return JSONResponse({"error": f"participant {participant_id}'s data is deleted already", "kind": "conflict"},
                                 status_code=409)
+        busy = game_writes_settled(request, p.id)
+        if busy is not None:
+            return JSONResponse({"error": busy, "kind": "not_now"}, status_code=409)
         rows = delete_participant_data(session, p, by="admin", reason="admin request")
         session.commit()
         return JSONResponse({"ok": True, "id": participant_id, "status": p.status, "rows_deleted": rows})

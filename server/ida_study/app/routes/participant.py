@@ -20,6 +20,7 @@ Unknown tokens get a plain HTML page with 404 (JSON {"error": ...} under /api).
 from __future__ import annotations
 
 import html
+import threading
 from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any
 
@@ -312,6 +313,21 @@ def post_device(token: str, body: DeviceIn, request: Request) -> JSONResponse:
         return _with_participant(request, token, action)
 
 
+def game_writes_settled(request: Request, participant_id: int, timeout_s: float = 30.0) -> str | None:
+    """Before deleting a participant's data: None once their game is disconnected and every game
+    write queued before now is done (a barrier job on the game's writer thread), else why not."""
+    hub = getattr(request.app.state, "hub", None)
+    if hub is None:
+        return None
+    if participant_id in hub.clients:
+        return "the game is still open; it is being closed, please try again in a moment"
+    done = threading.Event()
+    hub.writer.submit(lambda _session: None, lambda _result, _error: done.set())
+    if not done.wait(timeout_s):
+        return "the game's database writes are slow right now; please try again in a moment"
+    return None
+
+
 class WithdrawIn(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
     confirm: bool  # must be true: the page asks first
@@ -325,6 +341,9 @@ def post_withdraw(token: str, body: WithdrawIn, request: Request) -> JSONRespons
         return _api_error(422, "confirm must be true to withdraw", {"kind": journey.ErrorKind.INVALID})
 
     def action(session: Session, p: Participant) -> dict:
+        busy = game_writes_settled(request, p.id)
+        if busy is not None:
+            raise journey.JourneyError(journey.ErrorKind.NOT_NOW, busy, {"retry": True})
         return {"data": journey.withdraw(session, p)}
 
     return _with_participant(request, token, action)
