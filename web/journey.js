@@ -140,7 +140,7 @@ function deviceReport() {
   const mq = (q) => window.matchMedia(q).matches;
   return {
     width: Math.round(window.innerWidth), height: Math.round(window.innerHeight),
-    screen_width: Math.round(screen.width), screen_height: Math.round(screen.height),
+    screen_width: Math.round(window.screen.width), screen_height: Math.round(window.screen.height),
     max_touch_points: navigator.maxTouchPoints || 0,
     fine_pointer: mq("(any-pointer: fine)"), hover: mq("(any-hover: hover)"),
     mobile: navigator.userAgentData ? Boolean(navigator.userAgentData.mobile) : null,
