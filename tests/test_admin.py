@@ -157,6 +157,11 @@ def test_startup_message_prints_generated_token(tmp_path: Path) -> None:
     text = startup_message(study, "http://127.0.0.1:8000")
     assert study.admin_token in text and "generated now" in text
     assert "http://127.0.0.1:8000/s/" in text and "http://127.0.0.1:8000/admin" in text
+    open_line = next(line for line in text.splitlines() if line.startswith("open participant link: "))
+    preview_line = next(line for line in text.splitlines() if line.startswith("preview link"))
+    assert open_line.endswith("?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}")
+    preview = preview_line.rsplit(" ", 1)[1]
+    assert preview.startswith("http://127.0.0.1:8000/s/") and "?" not in preview and preview not in open_line
     study2 = open_study(s, make_engine(s.db))
     assert study2.admin_token == study.admin_token and study2.admin_token not in startup_message(study2, "http://x")
 
