@@ -47,7 +47,7 @@ def _screen(page, name: str, timeout_ms: int = 30_000) -> None:
 
 def _app(tmp_path: Path, **changes):
     doc = yaml.safe_load(DEMO.read_text())
-    doc.update(step_limit=50, countdown_s=0.3, **changes)
+    doc.update({"step_limit": 50, "countdown_s": 0.3, **changes})
     proto = tmp_path / "demo-short.yaml"
     proto.write_text(yaml.safe_dump(doc, sort_keys=False))
     settings = Settings(db=f"sqlite:///{tmp_path / 'recruit.db'}", protocol=proto, admin_token="browser-admin")
@@ -240,3 +240,69 @@ def test_completion_code_with_copy_button_and_quality_signals(tmp_path: Path) ->
             assert offsets and all(abs(v) < 1000 for v in offsets)  # the same machine's clock
         finally:
             browser.close()
+
+
+_SET_HIDDEN = """(hidden) => {
+  // Headless Chromium keeps every tab visible (bring_to_front and minimising change nothing), so
+  // the test sets what the page reads and fires the real event; everything after that is the real code.
+  Object.defineProperty(document, "visibilityState", { configurable: true, get: () => hidden ? "hidden" : "visible" });
+  Object.defineProperty(document, "hidden", { configurable: true, get: () => hidden });
+  document.dispatchEvent(new Event("visibilitychange"));
+}"""
+
+
+def test_hidden_tab_pauses_the_episode_and_the_hidden_time_is_stored(tmp_path: Path) -> None:
+    _require_chromium()
+    import httpx
+    from playwright.sync_api import expect, sync_playwright
+
+    # 10 s episodes at 50 steps/s: the pause falls inside the first practice episode
+    app, settings, _open_path, previews = _app(tmp_path, step_limit=500)
+    auth = {"Authorization": "Bearer browser-admin"}
+    with LiveServer(app) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+        def step_now(pid: int) -> int:
+            sessions = httpx.get(server.url + "/api/admin/game", headers=auth).json()["sessions"]
+            return next(s["steps_this_connection"] for s in sessions if s["participant_id"] == pid)
+
+        try:
+            page = browser.new_context(viewport={"width": 1100, "height": 900}).new_page()
+            page.goto(server.url + previews["pilot_only"])  # a one-condition preview: straight to the block
+            _screen(page, "block")
+            pid = _participant(settings, page.url.rsplit("/", 1)[1]).id
+            page.click("#start-block")
+            page.wait_for_selector("canvas.ida-canvas")
+            for _ in range(40):  # the episode's countdown, then steps
+                page.wait_for_timeout(100)
+                if step_now(pid) > 20:
+                    break
+            page.evaluate(_SET_HIDDEN, True)
+            expect(page.locator("#app")).to_contain_text("Paused: the episode waits", timeout=5000)
+            paused_at = step_now(pid)
+            page.wait_for_timeout(2000)
+            assert step_now(pid) == paused_at  # the server stopped stepping the episode
+            _shot(page, "07-paused")
+            page.evaluate(_SET_HIDDEN, False)
+            expect(page.locator("#app")).not_to_contain_text("Paused: the episode waits", timeout=5000)
+            page.wait_for_timeout(1500)
+            assert step_now(pid) == paused_at  # the resume countdown (3 s) has not run out yet
+            page.wait_for_timeout(2500)
+            assert step_now(pid) > paused_at  # and then it flies on
+            # the page reported the hidden span when the tab came back
+            with Session(create_engine(settings.db)) as s:
+                spans = s.scalars(select(QualityEvent).where(QualityEvent.participant_id == pid,
+                                                             QualityEvent.kind == "hidden")).all()
+            assert len(spans) == 1
+            seconds = (spans[0].ended_at - spans[0].started_at).total_seconds()
+            assert 1.9 <= seconds <= 4.0, seconds
+        finally:
+            browser.close()
+    from ida_study.export import export_tables
+
+    tables = export_tables(create_engine(settings.db))
+    eps = tables["episodes"]
+    first = eps[eps["participant_id"] == pid].sort_values("episode_id").iloc[0]
+    assert 1.9 <= first["hidden_s"] <= 4.0 and first["unfocused_s"] == 0
+    part = tables["participants"].set_index("participant_id").loc[pid]
+    assert part["rtt_p50_ms"] >= 0  # the page pinged its server meanwhile

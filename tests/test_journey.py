@@ -13,7 +13,6 @@ from ida_study.envs import PAD_POSITIONS
 from ida_study.study import journey
 from sqlalchemy import func, select
 from study_support import (
-    pass_gate,
     DEMO,
     LEGACY,
     PAPER,
@@ -24,6 +23,7 @@ from study_support import (
     fast_paper,
     make_app,
     page_of,
+    pass_gate,
     step,
     walk,
 )

@@ -97,12 +97,19 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
     const poll = setInterval(() => { if (!finished) sender.maybeSend(ws, input.read()); }, 100);
     const onBlur = () => sender.maybeSend(ws, { main: -1, side: 0 });  // keys held when the tab lost focus
     window.addEventListener("blur", onBlur);
+    // A hidden tab pauses the episode on the server (app/game/pause.py); shown again, it counts down.
+    let paused = false;
+    const sendVisibility = () => {
+      if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "visibility", hidden: document.visibilityState === "hidden" }));
+    };
+    document.addEventListener("visibilitychange", sendVisibility);
 
     function end(fn, value) {
       finished = true;
       cancelAnimationFrame(raf);
       clearInterval(poll);
       window.removeEventListener("blur", onBlur);
+      document.removeEventListener("visibilitychange", sendVisibility);
       input.dispose();
       fn(value);
     }
@@ -116,7 +123,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
       }
       if (frame && frame.intervened) o.flag = "assistant acting";
       const now = performance.now();
-      if (outcome) {
+      if (paused) {
+        Object.assign(o, { banner: "Paused", sub: "The game waits while this tab is hidden" });
+      } else if (outcome) {
         const [text, color] = OUTCOME_TEXT[outcome.outcome] || [outcome.outcome, "#ffffff"];
         Object.assign(o, { banner: text, color, sub: `${outcome.completed} of ${outcome.n_episodes} done` });
       } else if (countdownUntil > now) {
@@ -153,6 +162,15 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
         case "outcome":
           outcome = msg;
           break;
+        case "paused":
+          paused = true;
+          view.status.textContent = "Paused: the episode waits while this tab is hidden.";
+          break;
+        case "resumed":
+          paused = false;
+          view.status.textContent = "";
+          if (msg.countdown_s > 0) countdownUntil = performance.now() + 1000 * msg.countdown_s;
+          break;
         case "block_done":
           view.status.textContent = "Done! Saving finished.";
           renderer.draw(frame, { banner: "Round complete", sub: "Thank you" });
@@ -174,7 +192,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
     function connect() {
       ws = new WebSocket(wsUrl);
       sender.reset();
-      ws.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); };
+      ws.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); if (document.visibilityState === "hidden") sendVisibility(); };
       ws.onmessage = onMessage;
       ws.onclose = (ev) => {
         if (finished) return;

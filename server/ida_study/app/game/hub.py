@@ -35,7 +35,14 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_message, to_pilot_input
+from ida_study.app.game.messages import (
+    BadMessage,
+    InputMessage,
+    VisibilityMessage,
+    parse_client_message,
+    to_pilot_input,
+)
+from ida_study.app.game.pause import is_paused, set_hidden
 from ida_study.app.game.session import (
     GameSession,
     Phase,
@@ -324,6 +331,8 @@ class GameHub:
             s = client.session
             if s.lane in self._busy:
                 continue  # its lane's tick is in flight; it is looked at again when that one is done
+            if is_paused(s):
+                continue  # the participant's tab is hidden (app/game/pause.py)
             if s.phase is Phase.COUNTDOWN and now >= s.phase_until:
                 s.begin_playing(now)
             elif s.phase is Phase.OUTCOME and now >= s.phase_until:
@@ -516,6 +525,8 @@ class GameHub:
                 continue
             if isinstance(msg, InputMessage):
                 session.set_input(to_pilot_input(msg))
+            elif isinstance(msg, VisibilityMessage):
+                set_hidden(session, msg.hidden, time.monotonic(), outbox.send)
             else:
                 outbox.send({"type": "pong", "t": msg.t, "server_t": time.time() * 1e3})
 

@@ -3,6 +3,7 @@
 Client → server (JSON text frames):
     {"type": "input", "seq": int >= 0, "t": client_ms, "main": float, "side": float}
     {"type": "ping", "t": client_ms}
+    {"type": "visibility", "hidden": bool}      (the tab was hidden or shown: app/game/pause.py)
 Actions are clipped to [-1, 1]; anything else (not JSON, not an object, unknown type, extra or
 missing fields, wrong types, NaN/Infinity, over MAX_MESSAGE_CHARS) is answered with
 {"type": "error", "error": <code>, "detail": <what and where>} and otherwise ignored.
@@ -41,7 +42,14 @@ class PingMessage(_Strict):
     t: FiniteFloat
 
 
-MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage}
+class VisibilityMessage(_Strict):
+    """The page's tab was hidden or shown (app/game/pause.py)."""
+
+    type: Literal["visibility"]
+    hidden: bool
+
+
+MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage, "visibility": VisibilityMessage}
 
 
 class BadMessage(ValueError):
@@ -74,7 +82,7 @@ def _clip(v: float) -> float:
     return -1.0 if v < -1.0 else 1.0 if v > 1.0 else float(np.float32(v))
 
 
-def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage:
+def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage | VisibilityMessage:
     """Parse and validate one client frame, or raise BadMessage saying what is wrong."""
     if text is None:
         raise BadMessage("binary_not_supported", "send JSON text frames, not binary frames")

@@ -19,7 +19,13 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
 from ida_study.app.game.hub import CLOSE_POLICY, CLOSE_UNKNOWN_TOKEN, MAX_BAD_MESSAGES, MAX_TOKEN_CHARS
-from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_message, to_pilot_input
+from ida_study.app.game.messages import (
+    BadMessage,
+    InputMessage,
+    PingMessage,
+    parse_client_message,
+    to_pilot_input,
+)
 from ida_study.app.models import Participant
 
 router = APIRouter()
@@ -107,6 +113,8 @@ async def input_check_socket(websocket: WebSocket, participant_token: str) -> No
                 inp = to_pilot_input(msg)
                 reply = {"type": "input_echo", "seq": inp.seq, "t": inp.client_ts, "main": inp.main,
                          "side": inp.side, "server_t": time.time() * 1e3}
-            else:
+            elif isinstance(msg, PingMessage):
                 reply = {"type": "pong", "t": msg.t, "server_t": time.time() * 1e3}
+            else:
+                continue  # a visibility message means nothing here (no game runs on this socket)
             await websocket.send_text(json.dumps(reply))
