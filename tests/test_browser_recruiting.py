@@ -306,3 +306,55 @@ def test_hidden_tab_pauses_the_episode_and_the_hidden_time_is_stored(tmp_path: P
     assert 1.9 <= first["hidden_s"] <= 4.0 and first["unfocused_s"] == 0
     part = tables["participants"].set_index("participant_id").loc[pid]
     assert part["rtt_p50_ms"] >= 0  # the page pinged its server meanwhile
+
+
+def test_dashboard_shows_preview_links_test_badges_and_flags(tmp_path: Path) -> None:
+    _require_chromium()
+    from playwright.sync_api import expect, sync_playwright
+
+    app, settings, open_path, previews = _app(tmp_path)
+    with LiveServer(app) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            admin = browser.new_context(viewport={"width": 1400, "height": 1000}).new_page()
+            admin.goto(server.url + "/admin")
+            admin.fill("#token", "browser-admin")
+            admin.click("button[type=submit]")
+            expect(admin.locator("#preview-links a")).to_have_count(4)
+            expect(admin.locator("#preview-links a").first).to_have_text("Whole flow")
+            expect(admin.locator("#preview-links a[data-condition='ida']")).to_have_text("Assistant C only (ida)")
+            href = admin.locator("#preview-links a[data-condition='ida']").get_attribute("href")
+            assert href == server.url + previews["ida"]
+
+            # a preview participant and a refused phone show up with their badge and flag
+            preview = browser.new_context(viewport={"width": 1100, "height": 900}).new_page()
+            preview.goto(href)
+            _screen(preview, "block")
+            phone = browser.new_context(**pw.devices["Pixel 7"]).new_page()
+            phone.goto(server.url + open_path.replace("{{%PROLIFIC_PID%}}", "PIXEL-1"))
+            _screen(phone, "screened_out")
+            pv = _participant(settings, preview.url.rsplit("/", 1)[1]).id
+            ph = _participant(settings, phone.url.rsplit("/", 1)[1]).id
+            row = admin.locator(f"#participants tbody tr[data-participant='{pv}']")
+            expect(row).to_contain_text("test: preview", timeout=10_000)
+            expect(row.locator(".pill.test")).to_have_count(1)
+            phone_row = admin.locator(f"#participants tbody tr[data-participant='{ph}']")
+            expect(phone_row).to_contain_text("device: phone", timeout=10_000)
+            expect(phone_row).to_contain_text("screened_out")
+            expect(phone_row.locator(".pill.test")).to_have_count(0)
+
+            # the admin marks the phone participant as a test, then deletes its data
+            admin.fill("#test-id", str(ph))
+            admin.click("#test-form button[value=test]")
+            expect(admin.locator("#test-message")).to_contain_text(f"#{ph} is a test (admin)")
+            expect(phone_row).to_contain_text("test: admin", timeout=10_000)
+            admin.fill("#delete-id", str(ph))
+            admin.click("#delete-form button[type=submit]")
+            expect(admin.locator("#delete-message")).to_contain_text("Tick the box")
+            admin.check("#delete-confirm")
+            admin.click("#delete-form button[type=submit]")
+            expect(admin.locator("#delete-message")).to_contain_text(f"Participant #{ph}: data deleted")
+            expect(phone_row).to_contain_text("deleted", timeout=10_000)
+            _shot(admin, "08-dashboard")
+        finally:
+            browser.close()

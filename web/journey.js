@@ -687,7 +687,7 @@ function renderCompleted(view) {
   const parts = [el("h1", {}, "All done"), el("div", { class: "prose", html: c.message_html })];
   if (c.code) parts.push(el("p", {}, "Your completion code:"), el("p", { class: "code-row" }, el("span", { class: "code", id: "completion-code" }, c.code), " ", copyButton(c.code)));
   if (c.redirect_url) {
-    parts.push(el("p", {}, el("a", { href: c.redirect_url, class: "button primary", id: "redirect" }, "Return to the recruiting site")));
+    parts.push(el("p", {}, el("a", { href: c.redirect_url, class: "button primary", id: "redirect", rel: "noreferrer" }, "Return to the recruiting site")));
     // Only shown now: the server has confirmed every answer before this view exists.
     const t = setTimeout(() => { location.href = c.redirect_url; }, 5000);
     screen("completed", view, ...parts);
