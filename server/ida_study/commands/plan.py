@@ -80,6 +80,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shift", action="append", default=[], metavar="MEASURE:CONDITION=DELTA",
                    help="add DELTA to a condition's values (rates clipped to [0, 1]); repeatable")
     p.add_argument("--protocol", help="protocol name in --db (needed when the database holds several)")
+    p.add_argument("--include-test", action="store_true",
+                   help="with --db: keep test participants (previews, bots, marked by the admin); left out by default")
     g = p.add_argument_group("--simulate")
     g.add_argument("--protocol-file", type=Path, default=DEFAULT_PROTOCOL,
                    help="protocol whose conditions and orders are simulated (default paper_study.yaml)")
@@ -122,7 +124,8 @@ def _study(args: argparse.Namespace):
     if args.csv is not None:
         return measures_from_csv(args.csv), f"pilot data {args.csv}"
     if args.db is not None:
-        return measures_from_db(_engine(args.db), protocol=args.protocol), f"pilot data {args.db}"
+        return (measures_from_db(_engine(args.db), protocol=args.protocol, include_test=args.include_test),
+                f"pilot data {args.db}")
     import torch
     from ida_analysis.simulate import load_or_simulate, spec_from_protocol, study_from_episodes
 
