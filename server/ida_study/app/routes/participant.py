@@ -29,7 +29,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ida_study.app.models import Link, Participant, QualityEvent
@@ -349,6 +349,10 @@ def post_withdraw(token: str, body: WithdrawIn, request: Request) -> JSONRespons
     return _with_participant(request, token, action)
 
 
+# Per participant: a two-hour study pings 1,440 times; a page that sends far more is not ours.
+MAX_QUALITY_EVENTS = 20_000
+
+
 class SpanIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: str = Field(pattern=r"^(hidden|blur)$")  # tab hidden, or window unfocused
@@ -377,6 +381,9 @@ def post_quality(token: str, body: QualityIn, request: Request) -> JSONResponse:
             return _api_error(404, f"no participant with token {token!r}")
         if p.state in journey.TERMINAL and p.state != journey.COMPLETED:
             return JSONResponse({"ok": True, "stored": 0})
+        have = session.scalar(select(func.count()).select_from(QualityEvent).where(QualityEvent.participant_id == p.id))
+        if (have or 0) >= MAX_QUALITY_EVENTS:
+            return JSONResponse({"ok": True, "stored": 0, "note": f"at most {MAX_QUALITY_EVENTS} signals are kept"})
         rows = []
         for span in body.spans:
             ended = now - timedelta(milliseconds=span.ended_ms_ago)
