@@ -425,3 +425,27 @@ def test_bots_are_tests_analyze_counts_them_only_when_asked(tmp_path: Path) -> N
     assert exported.returncode == 0 and "test participants left out: 2 (2 bot); --include-test keeps them" in exported.stdout
     assert len(pd.read_csv(tmp_path / "e" / "participants.csv")) == 0
     assert pd.read_csv(tmp_path / "e" / "episodes.csv").empty
+
+
+def test_dashboard_download_leaves_tests_out_and_pseudonymises(tmp_path: Path) -> None:
+    import io
+    import zipfile
+
+    app, study = make_app(tmp_path)
+    client = client_for(app)
+    real = enrol(client, study, "REAL-ZIP")
+    o = client.get("/api/admin/overview", headers=AUTH).json()
+    whole = next(p["url"] for p in o["links"]["preview"] if p["condition_id"] is None).split("testserver")[-1]
+    client.get(whole)
+
+    def participants(query: str) -> pd.DataFrame:
+        r = client.get("/api/admin/export.zip" + query, headers=AUTH)
+        assert r.status_code == 200, r.text
+        with zipfile.ZipFile(io.BytesIO(r.content)) as zf:
+            return pd.read_csv(zf.open("participants.csv"))
+
+    default = participants("")
+    assert default["participant_id"].tolist() == [_p(study, real).id]
+    assert default.loc[0, "external_id"] == pseudonym(load_salt(study.settings.db, create=False), "REAL-ZIP")
+    assert len(participants("?include_test=1")) == 2
+    assert participants("?with_ids=1").loc[0, "external_id"] == "REAL-ZIP"
