@@ -30,7 +30,8 @@ SPAN_COLUMNS = {"hidden": "hidden_s", "blur": "unfocused_s"}
 
 
 def _utc(series: pd.Series) -> pd.Series:
-    return pd.to_datetime(series, utc=True)
+    # one resolution for every timestamp column, so they compare and fill into each other
+    return pd.to_datetime(series, utc=True).astype("datetime64[ns, UTC]")
 
 
 def _frame(conn: DBConnection, stmt) -> pd.DataFrame:
