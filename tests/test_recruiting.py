@@ -449,3 +449,41 @@ def test_dashboard_download_leaves_tests_out_and_pseudonymises(tmp_path: Path) -
     assert default.loc[0, "external_id"] == pseudonym(load_salt(study.settings.db, create=False), "REAL-ZIP")
     assert len(participants("?include_test=1")) == 2
     assert participants("?with_ids=1").loc[0, "external_id"] == "REAL-ZIP"
+
+
+def test_input_to_frame_latency_from_steps_and_the_clock_offset(tmp_path: Path) -> None:
+    from ida_study.app.models import STEP_FIELDS, Step
+
+    app, study = make_app(tmp_path)
+    client = client_for(app)
+    token = enrol(client, study, "LAT")
+    walk(client, study, token)
+    pid = _p(study, token).id
+    # the page's clock runs 1000 ms behind the server's; round trips of 20 ms
+    client.post(f"/api/p/{token}/quality", json={"rtt_ms": [20, 20, 20], "clock_offset_ms": 1000.0})
+    with study.sessions() as s, s.begin():
+        ep = s.scalars(select(Episode).where(Episode.participant_id == pid)).first()
+        base = 1_700_000_000.0
+        rows = []
+        for t in range(40):
+            seq = t // 4  # each input applied by 4 steps; the first of them counts
+            server_ts = base + t * 0.02
+            sent = base + seq * 4 * 0.02 - 0.030  # the input reached the server 30 ms before its first step
+            fields = dict.fromkeys(STEP_FIELDS, 0.0)
+            fields.update(t=t, intervened=False, input_seq=seq, server_ts=server_ts,
+                          client_ts=sent * 1000 - 1000.0, pilot_main=1.0 if t < 8 else -1.0, pilot_side=0.0)
+            rows.append(Step(episode_id=ep.id, **fields))
+        s.add_all(rows)
+        first = ep.id
+    tables = export_tables(study.engine)
+    part = tables["participants"].set_index("participant_id").loc[pid]
+    # 30 ms to the step that applied it + half the round trip for the frame's way back
+    assert part["input_latency_p50_ms"] == pytest.approx(40.0, abs=0.2)
+    assert part["input_latency_p95_ms"] == pytest.approx(40.0, abs=0.2)
+    eps = tables["episodes"].set_index("episode_id")
+    assert eps.loc[first, "input_steps"] == 8 and bool(eps.loc[first, "any_input"])
+    # without a measured clock offset the latency is not computed
+    other = enrol(client, study, "NO-OFFSET")
+    walk(client, study, other)
+    part2 = export_tables(study.engine)["participants"].set_index("participant_id").loc[_p(study, other).id]
+    assert pd.isna(part2["input_latency_p50_ms"]) and pd.isna(part2["rtt_p50_ms"])

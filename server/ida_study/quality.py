@@ -92,19 +92,18 @@ def participant_quality(conn: DBConnection, episodes: pd.DataFrame | None = None
     stats = {pid: _percentiles(v) for pid, v in rtt}
     out["rtt_p50_ms"] = out["participant_id"].map(lambda pid: stats.get(pid, (np.nan, np.nan))[0])
     out["rtt_p95_ms"] = out["participant_id"].map(lambda pid: stats.get(pid, (np.nan, np.nan))[1])
-    # the first step that applied each input: server time minus the page's time of the input
-    first = (select(Episode.participant_id, Step.input_seq,
-                    func.min(Step.server_ts * 1000.0 - Step.client_ts).label("raw_ms"))
-             .join(Episode, Step.episode_id == Episode.id)
-             .where(Step.input_seq >= 0, Step.client_ts.is_not(None))
-             .group_by(Episode.participant_id, Step.episode_id, Step.input_seq))
-    lat = _frame(conn, first)
+    # The first step that applied each input: server time minus the page's time of the input. Only
+    # for participants whose page measured a clock offset (else the two clocks cannot be compared),
+    # one participant at a time, so the memory stays that of one participant's inputs.
     p50, p95 = {}, {}
-    for pid, group in lat.groupby("participant_id"):
-        if pid not in offset.index:
-            continue  # no clock offset measured: the page's clock cannot be compared with the server's
-        half_rtt = stats.get(pid, (0.0, 0.0))[0] / 2 if pid in stats else 0.0
-        p50[pid], p95[pid] = _percentiles(group["raw_ms"] - offset[pid] + half_rtt)
+    for pid, off in offset.items():
+        first = (select(func.min(Step.server_ts * 1000.0 - Step.client_ts).label("raw_ms"))
+                 .join(Episode, Step.episode_id == Episode.id)
+                 .where(Episode.participant_id == int(pid), Step.input_seq >= 0, Step.client_ts.is_not(None))
+                 .group_by(Step.episode_id, Step.input_seq))
+        raw = pd.Series([r[0] for r in conn.execute(first)], dtype=float)
+        half_rtt = stats[pid][0] / 2 if pid in stats else 0.0
+        p50[pid], p95[pid] = _percentiles(raw - off + half_rtt)
     out["input_latency_p50_ms"] = out["participant_id"].map(p50)
     out["input_latency_p95_ms"] = out["participant_id"].map(p95)
     eps = episodes
