@@ -41,7 +41,8 @@ def test_admin_routes_reject_missing_and_wrong_credentials(tmp_path: Path, metho
     app, study = make_app(tmp_path)
     client = client_for(app)
     enrol(client, study, "P1")
-    body = {"reason": "x"} if path.endswith("exclude") else {"n": 1} if path.endswith("links") else None
+    bodies = {"exclude": {"reason": "x"}, "links": {"n": 1}, "test": {"test": True}, "delete": {"confirm": True}}
+    body = bodies.get(path.rsplit("/", 1)[-1])
     r = client.request(method, path, json=body)
     assert r.status_code == 401, (method, path, r.status_code)
     for bad in ({"Authorization": "Bearer wrong"}, {"Authorization": f"Bearer {ADMIN}x"}):
@@ -94,7 +95,8 @@ def test_overview_shows_live_progress(tmp_path: Path) -> None:
                                      "episodes_done": 0, "n_episodes": 1}
     assert sum(r["filled"] for r in o["orders"]) == 2 and len(o["orders"]) == 6
     assert [r["active"] for r in o["orders"]][:2] == [1, 1]
-    assert o["links"]["open"].endswith("?PROLIFIC_PID={{%PROLIFIC_PID%}}")
+    assert o["links"]["open"].endswith(
+        "?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}")
     assert o["versions"][0]["current"] and o["versions"][0]["participants"] == 2
     assert o["status_counts"] == {"active": 2}
 
@@ -155,6 +157,11 @@ def test_startup_message_prints_generated_token(tmp_path: Path) -> None:
     text = startup_message(study, "http://127.0.0.1:8000")
     assert study.admin_token in text and "generated now" in text
     assert "http://127.0.0.1:8000/s/" in text and "http://127.0.0.1:8000/admin" in text
+    open_line = next(line for line in text.splitlines() if line.startswith("open participant link: "))
+    preview_line = next(line for line in text.splitlines() if line.startswith("preview link"))
+    assert open_line.endswith("?PROLIFIC_PID={{%PROLIFIC_PID%}}&STUDY_ID={{%STUDY_ID%}}&SESSION_ID={{%SESSION_ID%}}")
+    preview = preview_line.rsplit(" ", 1)[1]
+    assert preview.startswith("http://127.0.0.1:8000/s/") and "?" not in preview and preview not in open_line
     study2 = open_study(s, make_engine(s.db))
     assert study2.admin_token == study.admin_token and study2.admin_token not in startup_message(study2, "http://x")
 

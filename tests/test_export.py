@@ -34,7 +34,8 @@ def documented_columns() -> dict[str, list[str]]:
 def test_documented_columns_match_the_export() -> None:
     assert documented_columns() == COLUMNS
     assert set(TABLES) == {"participants", "protocol_versions", "links", "transitions", "connections", "blocks",
-                          "episodes", "display_stalls", "steps", "answers", "page_visits"}
+                          "episodes", "display_stalls", "steps", "answers", "page_visits", "quality_events",
+                          "data_deletions"}
 
 
 @pytest.fixture

@@ -140,6 +140,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
   /** @type {{at: number, lost: number}[]} */
   let stalls = [];
   let stallNoticeUntil = 0;
+  let paused = false;  // the server paused the episode while this tab is hidden (app/game/pause.py)
 
   function overlay() {
     /** @type {{banner?: string, color?: string, sub?: string, flag?: string}} */
@@ -148,7 +149,9 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
     const frame = shown ? shown.frame : null;
     if (frame && frame.intervened) o.flag = "assistant acting";
     const now = performance.now();
-    if (outcome) {
+    if (paused) {
+      Object.assign(o, { banner: "Paused", sub: "The game waits while this tab is hidden" });
+    } else if (outcome) {
       const [text, color] = OUTCOME_TEXT[outcome.outcome] || [outcome.outcome, "#ffffff"];
       Object.assign(o, { banner: text, color, sub: `${outcome.completed} of ${outcome.n_episodes} done` });
     } else if (countdownUntil > now) {
@@ -218,6 +221,11 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
     const poll = setInterval(() => { if (!finished) sender.maybeSend(ws, input.read()); }, 100);
     const onBlur = () => sender.maybeSend(ws, { main: -1, side: 0 });  // keys held when the tab lost focus
     window.addEventListener("blur", onBlur);
+    // A hidden tab pauses the episode on the server (app/game/pause.py); shown again, it counts down.
+    const sendVisibility = () => {
+      if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "visibility", hidden: document.visibilityState === "hidden" }));
+    };
+    document.addEventListener("visibilitychange", sendVisibility);
 
     /** @param {(v: any) => void} fn @param {any} value */
     function end(fn, value) {
@@ -225,6 +233,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
       cancelAnimationFrame(raf);
       clearInterval(poll);
       window.removeEventListener("blur", onBlur);
+      document.removeEventListener("visibilitychange", sendVisibility);
       input.dispose();  // the canvas goes on fitting the window until it leaves the page
       fn(value);
     }
@@ -271,6 +280,17 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
         case "outcome":
           outcome = msg;
           break;
+        case "paused":
+          paused = true;
+          view.status.textContent = "Paused: the episode waits while this tab is hidden.";
+          break;
+        case "resumed":
+          paused = false;
+          // frames stopped on purpose: not a stall, and the playout starts again from the next frame
+          playout.reset(); lastT = -1; lastArrival = NaN;
+          view.status.textContent = "";
+          if (msg.countdown_s > 0) countdownUntil = performance.now() + 1000 * msg.countdown_s;
+          break;
         case "block_done":
           view.status.textContent = "Done! Saving finished.";
           doneMsg = msg;
@@ -294,7 +314,7 @@ export function runBlock({ container, wsUrl, mapping = DEFAULT_MAPPING, onEvent 
       const sock = new WebSocket(wsUrl);
       ws = sock;
       sender.reset();
-      sock.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); };
+      sock.onopen = () => { onEvent({ type: "connected" }); view.canvas.focus(); if (document.visibilityState === "hidden") sendVisibility(); };
       sock.onmessage = onMessage;
       sock.onclose = (ev) => {
         if (finished) return;

@@ -5,6 +5,7 @@ Client → server (JSON text frames):
     {"type": "ping", "t": client_ms}
     {"type": "stall", "t": client_ms, "from_t": int, "to_t": int, "gap_ms": float}
         (no frame arrived for gap_ms while playing, between frames from_t and to_t; stored)
+    {"type": "visibility", "hidden": bool}      (the tab was hidden or shown: app/game/pause.py)
 Actions are clipped to [-1, 1]; anything else (not JSON, not an object, unknown type, extra or
 missing fields, wrong types, NaN/Infinity, over MAX_MESSAGE_CHARS) is answered with
 {"type": "error", "error": <code>, "detail": <what and where>} and otherwise ignored.
@@ -53,7 +54,15 @@ class StallMessage(_Strict):
     gap_ms: Annotated[float, Field(ge=0, le=3_600_000, allow_inf_nan=False)]
 
 
-MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage, "stall": StallMessage}
+class VisibilityMessage(_Strict):
+    """The page's tab was hidden or shown (app/game/pause.py)."""
+
+    type: Literal["visibility"]
+    hidden: bool
+
+
+MESSAGES: dict[str, type[_Strict]] = {"input": InputMessage, "ping": PingMessage, "stall": StallMessage,
+                                  "visibility": VisibilityMessage}
 
 
 class BadMessage(ValueError):
@@ -86,7 +95,7 @@ def _clip(v: float) -> float:
     return -1.0 if v < -1.0 else 1.0 if v > 1.0 else float(np.float32(v))
 
 
-def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage | StallMessage:
+def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage | StallMessage | VisibilityMessage:
     """Parse and validate one client frame, or raise BadMessage saying what is wrong."""
     if text is None:
         raise BadMessage("binary_not_supported", "send JSON text frames, not binary frames")
