@@ -81,7 +81,7 @@ def test_faux_goal_space_is_seeded_and_in_range() -> None:
     ("edit", "field", "problem"),
     [
         (lambda d: d.update(episodes_per_blok=3), "episodes_per_blok", "unknown field"),
-        (lambda d: d["conditions"][1].update(mode="copilt"), "conditions[1].mode", "'pilot', 'copilot' or 'ida'"),
+        (lambda d: d["conditions"][1].update(mode="copilt"), "conditions[1].mode", "'pilot', 'copilot', 'ida', 'mlp_copilot', 'mlp_ia' or 'penalty'"),
         (lambda d: d["conditions"][1].update(gamma=1.5), "conditions[1].gamma", "less than or equal to 1"),
         (lambda d: d["conditions"][2].update(goal_space={"faux": 0}), "conditions[2].goal_space.faux", "greater than or equal to 1"),
         (lambda d: d["conditions"][2].update(goal_space="everywhere"), "conditions[2].goal_space", "'pads'"),

@@ -2,8 +2,11 @@
 
 ``pilot``: execute the pilot's action. ``copilot``: always execute the diffusion copilot's action
 (Yoneda et al.). ``ida``: execute the copilot's action only when intervention assistance says so.
+The paper's baselines (`ida_study.baselines`): ``mlp_copilot`` always executes the MLP copilot's
+action, ``mlp_ia`` executes it when intervention assistance (the same rule and Q as ``ida``) says
+so, and ``penalty`` lets the intervention-penalty agent decide whether to take over.
 `Controller.decide` handles a batch of sessions — each with its own mode, γ and goal space — with one
-batched copilot pass and one batched Q evaluation.
+batched pass per copilot and one batched Q evaluation.
 """
 
 from __future__ import annotations
@@ -15,12 +18,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ida_study.baselines import (
+    MLP_COPILOT_FILE,
+    PENALTY_FILE,
+    MLPCopilot,
+    PenaltyAgent,
+    load_mlp_copilot,
+    load_penalty,
+)
 from ida_study.diffusion import COPILOT_FILE, load_copilot
 from ida_study.envs import PAD_POSITIONS
 from ida_study.expert import EXPERT_FILE, Expert, load_expert
+from ida_study.expert import WEIGHTS_DIR as EXPERT_DIR
 from ida_study.ia import intervention
 
-MODES = ("pilot", "copilot", "ida")
+MODES = ("pilot", "copilot", "ida", "mlp_copilot", "mlp_ia", "penalty")
+DIFFUSION_MODES = ("copilot", "ida")
+MLP_MODES = ("mlp_copilot", "mlp_ia")
+IA_MODES = ("ida", "mlp_ia")  # intervention assistance decides
+ALWAYS_MODES = ("copilot", "mlp_copilot")  # the copilot's action every step
 
 # (goal-masked states (B, 8), pilot actions (B, 2), gammas (B,), generator) -> copilot actions (B, 2)
 Copilot = Callable[..., np.ndarray]
@@ -30,8 +46,8 @@ Copilot = Callable[..., np.ndarray]
 class Decision:
     executed: np.ndarray  # (B, 2) the action sent to the env
     copilot: np.ndarray  # (B, 2) the copilot's proposal; NaN rows in pilot mode
-    intervened: np.ndarray  # (B,) bool; always False outside IDA mode
-    advantage: np.ndarray  # (B,) IA advantage in [-1, 1]; NaN outside IDA mode
+    intervened: np.ndarray  # (B,) bool: IA (ida, mlp_ia) or the penalty agent took over; else False
+    advantage: np.ndarray  # (B,) IA advantage in [-1, 1] in ida / mlp_ia; NaN elsewhere
 
 
 def torch_seed(rng: np.random.Generator) -> int:
@@ -40,10 +56,13 @@ def torch_seed(rng: np.random.Generator) -> int:
 
 
 class Controller:
-    def __init__(self, expert: Expert, copilot: Copilot, default_goals: np.ndarray = PAD_POSITIONS) -> None:
+    def __init__(self, expert: Expert, copilot: Copilot, default_goals: np.ndarray = PAD_POSITIONS,
+                 mlp_copilot: MLPCopilot | None = None, penalty: PenaltyAgent | None = None) -> None:
         self.expert = expert
         self.copilot = copilot
         self.default_goals = np.asarray(default_goals, dtype=np.float32)
+        self.mlp_copilot = mlp_copilot
+        self.penalty = penalty
 
     def q(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return self.expert.q_t(obs, act)
@@ -68,6 +87,12 @@ class Controller:
         unknown = set(modes_arr.tolist()) - set(MODES)
         if unknown:
             raise ValueError(f"unknown control mode(s) {sorted(unknown)}; expected one of {MODES}")
+        if self.mlp_copilot is None and np.isin(modes_arr, MLP_MODES).any():
+            raise ValueError("modes mlp_copilot / mlp_ia need the MLP copilot, and none is loaded "
+                             "(weights/mlp_copilot.pt; `ida-study train mlp-copilot`)")
+        if self.penalty is None and (modes_arr == "penalty").any():
+            raise ValueError("mode penalty needs the intervention-penalty agent, and none is loaded "
+                             "(weights/penalty.pt; `ida-study train penalty`)")
         gam = np.broadcast_to(np.asarray(gammas, dtype=np.float64), (b,))
         if seed is None and rng is not None:
             seed = torch_seed(rng)
@@ -78,13 +103,24 @@ class Controller:
         advantage = np.full(b, np.nan, dtype=np.float32)
         executed = a_p.copy()
 
-        assisted = np.flatnonzero(modes_arr != "pilot")
+        assisted = np.flatnonzero(np.isin(modes_arr, DIFFUSION_MODES))
         if assisted.size:
             proposal = np.asarray(self.copilot(obs[assisted, :8], a_p[assisted], gam[assisted], generator=gen),
                                   dtype=np.float32)
             copilot[assisted] = proposal
             executed[assisted] = proposal
-        ida = np.flatnonzero(modes_arr == "ida")
+        mlp_rows = np.flatnonzero(np.isin(modes_arr, MLP_MODES))
+        if mlp_rows.size:
+            proposal = np.asarray(self.mlp_copilot(obs[mlp_rows, :8], a_p[mlp_rows]), dtype=np.float32)
+            copilot[mlp_rows] = proposal
+            executed[mlp_rows] = proposal
+        pen = np.flatnonzero(modes_arr == "penalty")
+        if pen.size:
+            flags, action, _gap = self.penalty.decide(obs[pen, :8], a_p[pen])
+            copilot[pen] = action
+            intervened[pen] = flags
+            executed[pen] = np.where(flags[:, None], action, a_p[pen])
+        ida = np.flatnonzero(np.isin(modes_arr, IA_MODES))
         if ida.size:
             goal_sets = self.default_goals if goals is None else [
                 self.default_goals if goals[i] is None else goals[i] for i in ida]
@@ -95,8 +131,12 @@ class Controller:
 
 
 def load_controller(weights_dir: str | Path | None = None, q_reduce: str = "min") -> Controller:
-    """The controller on the shipped (or given) expert and diffusion-copilot weights."""
-    d = Path(weights_dir) if weights_dir is not None else None
-    expert = load_expert(None if d is None else d / EXPERT_FILE, q_reduce=q_reduce)
-    copilot = load_copilot(None if d is None else d / COPILOT_FILE)
-    return Controller(expert, copilot)
+    """The controller on the shipped (or given) weights: the expert and the diffusion copilot, and
+    the baselines' MLP copilot and penalty agent where their files are there (a mode needing a
+    missing one is refused with a clear error when asked for)."""
+    d = Path(weights_dir) if weights_dir is not None else EXPERT_DIR
+    expert = load_expert(d / EXPERT_FILE, q_reduce=q_reduce)
+    copilot = load_copilot(d / COPILOT_FILE)
+    mlp_copilot = load_mlp_copilot(d / MLP_COPILOT_FILE) if (d / MLP_COPILOT_FILE).exists() else None
+    penalty = load_penalty(d / PENALTY_FILE) if (d / PENALTY_FILE).exists() else None
+    return Controller(expert, copilot, mlp_copilot=mlp_copilot, penalty=penalty)

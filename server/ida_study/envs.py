@@ -33,6 +33,8 @@ TIMEOUT = "timeout"
 RESTED_OFF_PAD = "rested_off_pad"
 OUTCOMES = (LANDED, CRASHED, TIMEOUT, RESTED_OFF_PAD)
 
+SETTLE_STEPS = 50  # "settled on the pad": both legs down between the flags this many steps in a row
+
 LANDING_BONUS = 100.0
 CRASH_PENALTY = -100.0
 OFF_PAD_PENALTY = -50.0
@@ -64,11 +66,27 @@ def pad_index(pad_x: float) -> int:
     return idx
 
 
+def pad_probabilities(weights) -> np.ndarray:
+    """Normalised pad-sampling probabilities from 9 non-negative weights (a clear error otherwise)."""
+    w = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if w.size != len(PAD_POSITIONS) or not np.all(np.isfinite(w)) or (w < 0).any() or w.sum() <= 0:
+        raise ValueError(f"pad weights must be {len(PAD_POSITIONS)} non-negative numbers, not all zero "
+                         f"(one per pad {PAD_POSITIONS.tolist()}), got {np.asarray(weights).tolist()}")
+    return w / w.sum()
+
+
 class GoalLunarLander(ll.LunarLander):
     """Continuous Lunar Lander whose landing pad moves to one of 9 positions each reset.
 
     reset(options=...) accepts ``pad`` (index 0..8) or ``pad_x`` (one of PAD_POSITIONS) to force
     the pad, and ``exploring_start`` (bool) to override the env's exploring-start probability.
+    ``pad_weights`` (9 non-negative numbers, training only) makes a pad drawn at reset more likely
+    in proportion to its weight; the default draws the nine pads uniformly.
+
+    Secondary outcome, never a replacement for ``landed``: ``info["settled"]`` says whether the
+    episode has landed or has had both legs down between the flags for ``SETTLE_STEPS``
+    consecutive steps at any time so far (the rule of Reddy et al.'s human study). A pilot that keeps firing keeps
+    the Box2D body awake, so it can sit on the pad without ever being "at rest".
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": ll.FPS}
@@ -78,6 +96,7 @@ class GoalLunarLander(ll.LunarLander):
         render_mode: str | None = None,
         max_episode_steps: int = DEFAULT_MAX_STEPS,
         exploring_starts: float = 0.0,
+        pad_weights: list[float] | tuple[float, ...] | np.ndarray | None = None,
     ) -> None:
         super().__init__(render_mode=render_mode, continuous=True)
         low = np.append(self.observation_space.low, -1.0).astype(np.float32)
@@ -85,6 +104,9 @@ class GoalLunarLander(ll.LunarLander):
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.max_episode_steps = int(max_episode_steps)
         self.exploring_starts = float(exploring_starts)
+        self.pad_probs = None if pad_weights is None else pad_probabilities(pad_weights)
+        self.settle_count = 0
+        self.settled = False
         self.goal_x = 0.0
         self.elapsed_steps = 0
         self._resetting = False
@@ -104,6 +126,8 @@ class GoalLunarLander(ll.LunarLander):
                 raise ValueError(f"options['pad'] must be in 0..{len(PAD_POSITIONS) - 1}, got {idx}")
         elif "pad_x" in options:
             idx = pad_index(float(options["pad_x"]))
+        elif self.pad_probs is not None:
+            idx = int(self.np_random.choice(len(PAD_POSITIONS), p=self.pad_probs))
         else:
             idx = int(self.np_random.integers(len(PAD_POSITIONS)))
         self.goal_x = float(PAD_POSITIONS[idx])
@@ -114,6 +138,7 @@ class GoalLunarLander(ll.LunarLander):
         if explore:
             self._exploring_start()
         self.elapsed_steps = 0
+        self.settle_count, self.settled = 0, False
         obs = self._observe()
         self._prev_shaping = self._shaping(obs)
         if self.render_mode == "human":
@@ -220,6 +245,13 @@ class GoalLunarLander(ll.LunarLander):
         side = abs(a_side) if abs(a_side) > 0.5 else 0.0
         reward -= 0.30 * main + 0.03 * side
 
+        if o[6] > 0.5 and o[7] > 0.5 and self.helipad_x1 <= self.lander.position.x <= self.helipad_x2:
+            self.settle_count += 1
+            if self.settle_count >= SETTLE_STEPS:
+                self.settled = True
+        else:
+            self.settle_count = 0
+
         outcome = None
         if self.game_over or abs(o[0]) >= 1.0:
             outcome, reward = CRASHED, CRASH_PENALTY
@@ -233,7 +265,9 @@ class GoalLunarLander(ll.LunarLander):
         truncated = not terminated and self.elapsed_steps >= self.max_episode_steps
         if truncated:
             outcome = TIMEOUT
-        info: dict[str, Any] = {"pad_x": self.goal_x}
+        if outcome == LANDED:
+            self.settled = True  # at rest between the flags: settled by any rule
+        info: dict[str, Any] = {"pad_x": self.goal_x, "settled": self.settled}
         if outcome is not None:
             info["outcome"] = outcome
         return obs, float(reward), terminated, truncated, info

@@ -1,34 +1,36 @@
 """Benchmark a surrogate pilot under a control mode: outcome rates with 95 % Wilson intervals.
 
-Intervention rate is the fraction of steps on which the copilot's action was executed: 0 for
-pilot-only, 1 for the always-on copilot, measured for IDA. Latency is the wall time of one batched
+The primary outcome is ``landed`` (``success``); ``settled`` (landed, or both legs down between
+the flags for 50 steps in a row at some point: Reddy et al.'s rule) is a secondary outcome
+reported beside it, never instead of it.
+
+Intervention rate is the fraction of steps on which the copilot's (or the penalty agent's) action
+was executed: 0 for pilot-only, 1 for the always-on copilots, measured for IDA, MLP-IA and penalty. Latency is the wall time of one batched
 `Controller.decide` call, also divided by the number of sessions it decided for.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections import Counter
 
 import numpy as np
 import torch
 
-from ida_study.control import Controller
+from ida_study.control import ALWAYS_MODES, IA_MODES, Controller
 from ida_study.envs import OUTCOMES
 from ida_study.pilots import make_pilot
 from ida_study.rollout import run_vectorized
 
 
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval for k successes out of n."""
+def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval for k successes out of n (SciPy's ``binomtest(...).proportion_ci``)."""
     if n == 0:
         return (float("nan"), float("nan"))
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return (float(ci.low), float(ci.high))
 
 
 def evaluate(
@@ -59,9 +61,9 @@ def evaluate(
         stats["decide_s"] += time.perf_counter() - t0
         stats["decide_calls"] += 1
         stats["steps"] += len(slots)  # one decision per session-step
-        if mode == "copilot":
+        if mode in ALWAYS_MODES:
             stats["copilot_steps"] += len(slots)
-        elif mode == "ida":
+        elif mode in IA_MODES or mode == "penalty":
             stats["copilot_steps"] += int(d.intervened.sum())
             adv_sum[0] += float(np.nansum(d.advantage))
         return d.executed
@@ -77,8 +79,11 @@ def evaluate(
     for outcome, key in zip(OUTCOMES, ("success", "crash", "timeout", "rested_off_pad"), strict=True):
         out[f"{key}_rate"] = counts[outcome] / n
         out[f"{key}_ci95"] = list(wilson(counts[outcome], n))
+    n_settled = sum(r.settled for r in records)
+    out["settled_rate"] = n_settled / n
+    out["settled_ci95"] = list(wilson(n_settled, n))
     out["intervention_rate"] = stats["copilot_steps"] / max(stats["steps"], 1)
-    out["mean_advantage"] = adv_sum[0] / max(stats["steps"], 1) if mode == "ida" else None
+    out["mean_advantage"] = adv_sum[0] / max(stats["steps"], 1) if mode in IA_MODES else None
     out["mean_return"] = float(np.mean([r.total_return for r in records]))
     out["mean_steps"] = float(np.mean([r.steps for r in records]))
     out["decide_ms_per_call"] = 1000 * stats["decide_s"] / max(stats["decide_calls"], 1)
@@ -105,6 +110,7 @@ def format_result(r: dict) -> str:
         f"  crash     {pct('crash')}",
         f"  timeout   {pct('timeout')}",
         f"  off-pad   {pct('rested_off_pad')}",
+        f"  settled   {pct('settled')}   (secondary: landed, or 50 steps with both legs on the pad)",
         f"  intervention rate {100 * r['intervention_rate']:.1f} %   mean return {r['mean_return']:.1f}   "
         f"mean steps {r['mean_steps']:.0f}",
         f"  decision latency {r['decide_ms_per_call']:.2f} ms per batched call "

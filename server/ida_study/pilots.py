@@ -1,10 +1,29 @@
-"""Surrogate pilots: the expert, corrupted by a two-state Markov chain, or quantised to keys.
+"""Surrogate pilots: the expert, corrupted by a two-state Markov chain, quantised to keys, or a
+model of a person at a keyboard.
 
 While corruption is *on*, a **noisy** pilot emits a uniform random action and a **laggy** pilot
 repeats its previous action; the chain turns on with probability ``p_on`` per step and off with
 ``p_off`` (defaults 0.1 / 0.1: about half of all steps corrupted, in runs of about 10). The
 **keyboard** pilot only emits what a person pressing keys can: main engine off (-1) or full (+1),
-side engines left (-1), none (0) or right (+1), taken from the expert's action.
+side engines left (-1), none (0) or right (+1), taken from the expert's action. It is a load-test
+bot (it lands about 85 % alone), not a model of a person.
+
+The **human** pilot is a *model* of a person flying with the arrow keys, built so that alone it
+lands about as often as the people of the IDA paper's study did without help (about 14 %). It is a
+model with parameters calibrated to that one number, not data about people. Per step it:
+
+1. **reacts late:** it decides on the observation of ``delay`` steps ago (12 steps = 240 ms at
+   50 steps/s, a typical visual reaction time);
+2. **steers imperfectly toward the pad:** it aims at the pad's x plus an offset drawn once per
+   episode from N(0, ``aim_sd``²) (in the observation's normalised units; the pads are 0.2 apart),
+   and decides what to do as the expert would for that aim point;
+3. **presses keys:** the intent becomes key presses (main engine on/off, side left/none/right)
+   through the keyboard pilot's thresholds, after Gaussian noise of standard deviation
+   ``key_sd`` is added to it (misjudged pushes);
+4. **holds keys:** a new key combination takes over only after the previous one has been held
+   ``hold`` steps (80 ms: key presses are not 50 Hz);
+5. **slips:** with probability ``lapse`` per decision it presses a uniformly random key
+   combination instead (inattention, wrong key).
 
 Pilots are batched: one object drives ``n`` episodes, each with its own chain state.
 """
@@ -15,7 +34,10 @@ import numpy as np
 
 from ida_study.expert import Expert
 
-PILOTS = ("expert", "noisy", "laggy", "keyboard")
+PILOTS = ("expert", "noisy", "laggy", "keyboard", "human")
+
+# The human pilot's calibrated defaults (see the module docstring and docs/model_card.md).
+HUMAN_DEFAULTS = {"delay": 9, "aim_sd": 0.15, "key_sd": 0.15, "hold": 2, "lapse": 0.02}
 
 
 def quantize_keys(action: np.ndarray) -> np.ndarray:
@@ -31,6 +53,8 @@ class SurrogatePilot:
                  p_on: float = 0.1, p_off: float = 0.1) -> None:
         if kind not in PILOTS:
             raise ValueError(f"unknown pilot {kind!r}; expected one of {PILOTS}")
+        if kind == "human":
+            raise ValueError("the human pilot is a HumanPilot; use make_pilot('human', ...)")
         for name, p in (("p_on", p_on), ("p_off", p_off)):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {p}")
@@ -71,6 +95,73 @@ class SurrogatePilot:
         return action[0] if single else action
 
 
-def make_pilot(kind: str, expert: Expert, seed: int = 0, n: int = 1, **params) -> SurrogatePilot:
-    """A surrogate pilot of ``kind`` (expert|noisy|laggy|keyboard) driven by ``expert``."""
+class HumanPilot:
+    """The human-like surrogate (module docstring): late, key presses, imperfect aim, noise."""
+
+    kind = "human"
+
+    def __init__(self, expert: Expert, n: int = 1, seed: int = 0, delay: int = HUMAN_DEFAULTS["delay"],
+                 aim_sd: float = HUMAN_DEFAULTS["aim_sd"], key_sd: float = HUMAN_DEFAULTS["key_sd"],
+                 hold: int = HUMAN_DEFAULTS["hold"], lapse: float = HUMAN_DEFAULTS["lapse"]) -> None:
+        if int(delay) != delay or delay < 0:
+            raise ValueError(f"delay must be a whole number of steps >= 0, got {delay}")
+        if int(hold) != hold or hold < 1:
+            raise ValueError(f"hold must be a whole number of steps >= 1, got {hold}")
+        for name, v in (("aim_sd", aim_sd), ("key_sd", key_sd)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a standard deviation >= 0, got {v}")
+        if not 0.0 <= lapse <= 1.0:
+            raise ValueError(f"lapse must be a probability in [0, 1], got {lapse}")
+        self.expert, self.n = expert, n
+        self.delay, self.hold, self.aim_sd, self.key_sd, self.lapse = int(delay), int(hold), aim_sd, key_sd, lapse
+        self.rng = np.random.default_rng(seed)
+        self.history = np.zeros((n, self.delay + 1, 9), dtype=np.float32)  # ring buffer of observations
+        self.t = np.zeros(n, dtype=np.int64)  # steps decided this episode
+        self.held = np.zeros(n, dtype=np.int64)  # steps the current keys have been held
+        self.keys = np.tile(np.array([-1.0, 0.0], dtype=np.float32), (n, 1))  # nothing pressed
+        self.aim = np.zeros(n, dtype=np.float32)
+        self.reset()
+
+    def reset(self, rows: np.ndarray | slice | None = None) -> None:
+        """Fresh episodes for ``rows``: no keys pressed, no memory, a new aim offset."""
+        idx = np.arange(self.n)[slice(None) if rows is None else rows]
+        self.t[idx], self.held[idx] = 0, 0
+        self.keys[idx] = (-1.0, 0.0)
+        self.aim[idx] = self.rng.normal(0.0, self.aim_sd, size=idx.size) if self.aim_sd > 0 else 0.0
+
+    def act(self, obs: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        single = obs.ndim == 1
+        obs2 = obs[None] if single else obs
+        rows = np.arange(self.n) if rows is None else np.asarray(rows)
+        size = self.delay + 1
+        first = self.t[rows] == 0
+        if first.any():  # the first view of an episode fills the memory
+            self.history[rows[first]] = obs2[first][:, None, :]
+        self.history[rows, self.t[rows] % size] = obs2
+        seen = self.history[rows, (self.t[rows] + 1) % size].copy()  # the observation `delay` steps ago
+        seen[:, 8] = np.clip(seen[:, 8] + self.aim[rows], -1.0, 1.0)
+        intent = self.expert.act(seen)
+        intent = intent + self.rng.normal(0.0, self.key_sd, size=intent.shape).astype(np.float32)
+        wanted = quantize_keys(intent)
+        slip = self.rng.random(rows.size) < self.lapse
+        if slip.any():
+            wanted[slip, 0] = self.rng.choice([-1.0, 1.0], size=int(slip.sum()))
+            wanted[slip, 1] = self.rng.choice([-1.0, 0.0, 1.0], size=int(slip.sum()))
+        held = self.held[rows] + 1
+        change = (held >= self.hold) & (wanted != self.keys[rows]).any(axis=1)
+        keys = np.where(change[:, None], wanted, self.keys[rows])
+        self.keys[rows] = keys
+        self.held[rows] = np.where(change, 0, held)
+        self.t[rows] += 1
+        return keys[0] if single else keys
+
+
+def make_pilot(kind: str, expert: Expert, seed: int = 0, n: int = 1, **params) -> SurrogatePilot | HumanPilot:
+    """A surrogate pilot of ``kind`` (expert|noisy|laggy|keyboard|human) driven by ``expert``.
+
+    ``params`` are the pilot's own: ``p_on``/``p_off`` for noisy and laggy, the keys of
+    `HUMAN_DEFAULTS` for human."""
+    if kind == "human":
+        return HumanPilot(expert, n=n, seed=seed, **params)
     return SurrogatePilot(kind, expert, n=n, seed=seed, **params)

@@ -27,6 +27,7 @@ class EpisodeRecord:
     total_return: float = 0.0
     steps: int = 0
     exploring_start: bool = False
+    settled: bool = False  # the secondary outcome (see GoalLunarLander): landed, or 50 steps on the pad
     extra: dict = field(default_factory=dict)
 
 
@@ -87,6 +88,7 @@ def run_vectorized(
             rewards[k] = r
             obs[slot] = o
             if term or trunc:
+                rec.settled = bool(info.get("settled", False))
                 finished.append((int(slot), info["outcome"]))
         if on_step is not None:  # before any slot starts its next episode
             on_step(slots, before, actions, rewards)

@@ -40,6 +40,35 @@ def _positive(text: str) -> int:
     return int(text)
 
 
+def _param(text: str) -> tuple[str, float]:
+    key, sep, value = text.partition("=")
+    try:
+        if not sep or not key:
+            raise ValueError
+        return key.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--pilot-param must be KEY=NUMBER (e.g. p_on=0.3), got {text!r}") from None
+
+
+def _names(allowed: tuple[str, ...], what: str):
+    def parse(text: str) -> tuple[str, ...]:
+        if text == "all":
+            return allowed
+        names = tuple(t.strip() for t in text.split(",") if t.strip())
+        bad = [n for n in names if n not in allowed]
+        if bad or not names:
+            raise argparse.ArgumentTypeError(f"--{what}: unknown {bad or text!r}; expected 'all' or a comma-separated "
+                                             f"list of {', '.join(allowed)}")
+        return names
+    return parse
+
+
+# Sensitivity rows of --sensitivity: the paper's pilot settings as i.i.d. corruption
+# (p_on = ε, p_off = 1 − ε makes each step corrupted with probability ε independently).
+SENSITIVITY = (("noisy", "noisy eps=0.3", {"p_on": 0.3, "p_off": 0.7}),
+               ("laggy", "laggy p=0.85", {"p_on": 0.85, "p_off": 0.15}))
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="benchmark a surrogate pilot under a control mode")
     p.add_argument("--pilot", choices=PILOTS, default="noisy")
@@ -51,9 +80,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-envs", type=_positive, default=100, help="envs stepped together")
     p.add_argument("--weights-dir", type=Path, default=None)
     p.add_argument("--q", choices=("min", "q1", "mean"), default="min", help="critic reduction for IA")
+    p.add_argument("--pilot-param", type=_param, action="append", default=[], metavar="KEY=VALUE",
+                   help="a surrogate pilot parameter (noisy/laggy: p_on, p_off; human: delay, aim_sd, key_sd, "
+                        "hold, lapse); repeatable")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--table", type=Path, default=None,
-                   help="run every pilot x mode cell and write a Markdown table to this file")
+                   help="run every pilot x mode cell and write a Markdown table to this file (and .json)")
+    p.add_argument("--pilots", type=_names(PILOTS, "pilots"), default=("expert", "noisy", "laggy", "keyboard"),
+                   help="--table's pilots: 'all' or a comma-separated list (default expert,noisy,laggy,keyboard)")
+    p.add_argument("--modes", type=_names(MODES, "modes"), default=("pilot", "copilot", "ida"),
+                   help="--table's modes: 'all' or a comma-separated list (default pilot,copilot,ida)")
+    p.add_argument("--sensitivity", action="store_true",
+                   help="--table also runs the paper's pilot settings: noisy with eps 0.3, laggy with p 0.85")
     p.add_argument("--gif", type=Path, default=None,
                    help="instead of the benchmark, fly one episode (seed --seed) and save it as a GIF")
     p.set_defaults(func=run)
@@ -81,16 +119,26 @@ def run(args) -> int:
                                         gamma=args.gamma)))
         return 0
     kw = dict(episodes=args.episodes, seed=args.seed, gamma=args.gamma, goals=goals, n_envs=args.n_envs)
-    if args.table is None:
-        result = evaluate(controller, args.pilot, args.mode, **kw)
-        print(json.dumps(result) if args.json else format_result(result))
-        return 0
-    results = []
-    for pilot in ("expert", "noisy", "laggy", "keyboard"):
-        for mode in MODES:
-            r = evaluate(controller, pilot, mode, **kw)
-            print(format_result(r), flush=True)
-            results.append(r)
+    try:
+        if args.table is None:
+            result = evaluate(controller, args.pilot, args.mode, pilot_params=dict(args.pilot_param), **kw)
+            print(json.dumps(result) if args.json else format_result(result))
+            return 0
+        cells = [(pilot, pilot, {}) for pilot in args.pilots] + (list(SENSITIVITY) if args.sensitivity else [])
+        results = []
+        from tqdm import tqdm
+
+        with tqdm(total=len(cells) * len(args.modes), desc="table cells", unit="cell") as bar:
+            for pilot, label, params in cells:
+                for mode in args.modes:
+                    r = evaluate(controller, pilot, mode, pilot_params=params, **kw)
+                    r["label"], r["pilot_params"] = label, params
+                    tqdm.write(format_result(r))
+                    results.append(r)
+                    bar.update(1)
+    except (ValueError, TypeError) as exc:  # a missing baseline model or a bad pilot parameter
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     write_table(results, args, args.table)
     return 0
 
@@ -102,18 +150,35 @@ def write_table(results: list[dict], args, path: Path) -> None:
 
     cmd = " ".join(["ida-study", *sys.argv[1:]]) if sys.argv and "ida-study" in sys.argv[0] else \
         f"ida-study eval --table {path} --episodes {args.episodes} --seed {args.seed} --gamma {args.gamma}"
+    labels = list(dict.fromkeys(r.get("label", r["pilot"]) for r in results))
+    modes = list(dict.fromkeys(r["mode"] for r in results))
+    by = {(r.get("label", r["pilot"]), r["mode"]): r for r in results}
+    summary = [
+        "Landed % [95 % CI] (primary outcome); settled % below it (secondary: landed, or both legs "
+        "down between the flags for 50 steps in a row).",
+        "",
+        "| pilot | " + " | ".join(modes) + " |",
+        "| --- | " + " | ".join("---" for _ in modes) + " |",
+    ]
+    for label in labels:
+        summary.append(f"| {label} | " + " | ".join(
+            cell(by[label, m], "success") if (label, m) in by else "" for m in modes) + " |")
+        summary.append("| settled | " + " | ".join(
+            cell(by[label, m], "settled") if (label, m) in by else "" for m in modes) + " |")
     lines = [
-        "| pilot | mode | success % [95 % CI] | crash % | timeout % | off-pad % | intervention % | mean return | ms/decide call |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| pilot | mode | success % [95 % CI] | settled % (secondary) | crash % | timeout % | off-pad % "
+        "| intervention % | mean return | ms/decide call |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         lines.append(
-            f"| {r['pilot']} | {r['mode']} | {cell(r, 'success')} | {cell(r, 'crash')} | {cell(r, 'timeout')} "
+            f"| {r.get('label', r['pilot'])} | {r['mode']} | {cell(r, 'success')} | {cell(r, 'settled')} "
+            f"| {cell(r, 'crash')} | {cell(r, 'timeout')} "
             f"| {cell(r, 'rested_off_pad')} | {100 * r['intervention_rate']:.1f} | {r['mean_return']:.1f} "
             f"| {r['decide_ms_per_call']:.2f} |"
         )
     total = sum(r["wall_s"] for r in results)
-    body = "\n".join(lines)
+    body = "\n".join(summary) + "\n\nEvery cell in full:\n\n" + "\n".join(lines)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
         f"<!-- generated by: {cmd} -->\n\n{body}\n\n"

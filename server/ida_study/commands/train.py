@@ -10,7 +10,7 @@ from ida_study.expert import WEIGHTS_DIR
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train the expert, collect demonstrations, train the copilot")
+    p = sub.add_parser("train", help="train the expert, collect demonstrations, train the copilots and baselines")
     tsub = p.add_subparsers(dest="what", required=True)
 
     e = tsub.add_parser("expert", help="SAC expert with exploring starts (checkpoints and resumes)")
@@ -18,6 +18,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--out", type=Path, default=WEIGHTS_DIR / "expert.pt")
     e.add_argument("--steps", type=int, help="total env steps (default 600000)")
     e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--init-from", type=Path, default=None,
+                   help="fine-tune this exported expert (e.g. server/ida_study/weights/expert.pt) instead of "
+                        "starting from scratch; lower learning rate and small initial entropy by default")
+    e.add_argument("--pad-weights", type=_pad_weights, default=None,
+                   help="training pad-sampling weights, 9 comma-separated numbers (pads -0.8..+0.8)")
+    e.add_argument("--lr", type=float, default=None, help="learning rate (default 3e-4; 1e-4 with --init-from)")
+    e.add_argument("--ent-coef", default=None, help="SB3 entropy coefficient: auto, auto_<init> or a number")
     e.add_argument("--export-only", action="store_true", help="export the latest checkpoint and stop")
     e.add_argument("--quick", action="store_true", help="a tiny run that finishes in seconds (tests)")
     e.set_defaults(func=_expert)
@@ -37,12 +44,60 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--quick", action="store_true")
     c.set_defaults(func=_copilot)
 
+    m = tsub.add_parser("mlp-copilot", help="MLP copilot behaviour-cloned on the demonstrations (baseline)")
+    m.add_argument("--demos", type=Path, default=Path("runs/demos.npz"))
+    m.add_argument("--run-dir", type=Path, default=Path("runs/mlp_copilot"))
+    m.add_argument("--out", type=Path, default=WEIGHTS_DIR / "mlp_copilot.pt")
+    m.add_argument("--steps", type=int, help="gradient steps (default 15000)")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--quick", action="store_true")
+    m.set_defaults(func=_mlp_copilot)
+
+    q = tsub.add_parser("penalty", help="intervention-penalty agent (Tan et al. 2022) by double DQN with surrogate "
+                                        "pilots (checkpoints and resumes)")
+    q.add_argument("--expert", type=Path, default=WEIGHTS_DIR / "expert.pt", help="drives the surrogate pilots")
+    q.add_argument("--mlp-copilot", type=Path, default=WEIGHTS_DIR / "mlp_copilot.pt",
+                   help="the agent's (frozen) action head")
+    q.add_argument("--run-dir", type=Path, default=Path("runs/penalty"))
+    q.add_argument("--out", type=Path, default=WEIGHTS_DIR / "penalty.pt")
+    q.add_argument("--transitions", type=int, help="env transitions (default 400000)")
+    q.add_argument("--penalty", type=float, help="reward cost per takeover step (default 0.5)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--quick", action="store_true")
+    q.set_defaults(func=_penalty)
+
+
+def _pad_weights(text: str) -> tuple[float, ...]:
+    from ida_study.envs import pad_probabilities
+
+    try:
+        values = tuple(float(v) for v in text.split(","))
+        pad_probabilities(values)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--pad-weights: {exc}") from None
+    return values
+
 
 def _expert(args) -> int:
     from ida_study.train.expert import ExpertConfig, export_from_checkpoint, train_expert
 
-    cfg = ExpertConfig.quick() if args.quick else ExpertConfig()
+    if args.quick:
+        cfg = ExpertConfig.quick()
+        if args.init_from is not None:
+            cfg.learning_rate, cfg.ent_coef = 1e-4, "auto_0.01"
+    else:
+        cfg = ExpertConfig.finetune() if args.init_from is not None else ExpertConfig()
     cfg.seed = args.seed
+    if args.init_from is not None:
+        if not args.init_from.exists():
+            print(f"error: --init-from {args.init_from} does not exist")
+            return 2
+        cfg.init_from = str(args.init_from)
+    cfg.pad_weights = args.pad_weights
+    if args.lr is not None:
+        cfg.learning_rate = args.lr
+    if args.ent_coef is not None:
+        cfg.ent_coef = args.ent_coef
     if args.steps:
         cfg.total_steps = args.steps
     if args.export_only:
@@ -78,5 +133,44 @@ def _copilot(args) -> int:
         print(f"error: demonstrations not found at {args.demos}; run `ida-study train demos` first")
         return 2
     summary = train_copilot(args.demos, cfg, args.run_dir, args.out)
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
+    return 0
+
+
+def _mlp_copilot(args) -> int:
+    from ida_study.train.mlp_copilot import MLPCopilotConfig, train_mlp_copilot
+
+    cfg = MLPCopilotConfig.quick() if args.quick else MLPCopilotConfig()
+    cfg.seed = args.seed
+    if args.steps:
+        cfg.steps = args.steps
+    if not args.demos.exists():
+        print(f"error: demonstrations not found at {args.demos}; run `ida-study train demos` first")
+        return 2
+    summary = train_mlp_copilot(args.demos, cfg, args.run_dir, args.out)
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
+    return 0
+
+
+def _penalty(args) -> int:
+    from ida_study.baselines import load_mlp_copilot
+    from ida_study.expert import load_expert
+    from ida_study.train.penalty import PenaltyConfig, train_penalty
+
+    cfg = PenaltyConfig.quick() if args.quick else PenaltyConfig()
+    cfg.seed = args.seed
+    if args.transitions:
+        cfg.transitions = args.transitions
+    if args.penalty is not None:
+        if args.penalty < 0:
+            print(f"error: --penalty must be >= 0, got {args.penalty}")
+            return 2
+        cfg.penalty = args.penalty
+    try:
+        expert, head = load_expert(args.expert), load_mlp_copilot(args.mlp_copilot)
+    except FileNotFoundError as exc:
+        print(f"error: {exc}")
+        return 2
+    summary = train_penalty(expert, head, cfg, args.run_dir, args.out)
     print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
     return 0

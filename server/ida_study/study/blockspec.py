@@ -16,7 +16,7 @@ class BlockSpec:
     block_index: int  # practice: 0; test blocks: 0..n-1 in the participant's order
     condition_id: str
     label: str  # neutral label the participant sees (never the mode)
-    mode: str  # "pilot" | "copilot" | "ida"
+    mode: str  # one of ida_study.control.MODES
     gamma: float = 0.2
     goals: np.ndarray = field(default_factory=lambda: PAD_POSITIONS.copy())  # IA goal space
     goal_space: str = "pads"  # how the goals were specified, for the episode record

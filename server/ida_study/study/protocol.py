@@ -27,7 +27,7 @@ from pydantic import (
 
 from ida_study.envs import PAD_POSITIONS
 
-Mode = Literal["pilot", "copilot", "ida"]
+Mode = Literal["pilot", "copilot", "ida", "mlp_copilot", "mlp_ia", "penalty"]  # ida_study.control.MODES
 SLUG = r"^[A-Za-z0-9_.-]+$"
 
 

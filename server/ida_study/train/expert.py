@@ -4,7 +4,15 @@ Runs for hours on 2 CPU cores, so it checkpoints the model *and* its replay buff
 ``checkpoint_every`` steps into ``run_dir`` and resumes from there when started again with the
 same ``run_dir``. Progress (steps/s, outcome rates of recent episodes) is printed as it goes.
 At the end (and with ``--export`` at any time) the actor and both critics are exported to a small
-torch file that `ida_study.expert.Expert` loads without stable-baselines3's classes.
+torch file that `ida_study.expert.Expert` loads without stable-baselines3's classes; every
+checkpoint is also exported to ``run_dir/exports/expert_<steps>.pt`` so candidates can be
+evaluated while the run goes on.
+
+Fine-tuning (``init_from``): a fresh SB3 SAC of the same architecture gets the actor and both
+critics of an exported expert (the target critics start equal to the critics), then fills its
+replay buffer with ``learning_starts`` steps of that policy's own (stochastic) actions instead of
+uniform random ones, and trains on from there. ``pad_weights`` re-weights which pad a training
+episode gets (e.g. towards the pads the expert fails on); evaluation always uses every pad equally.
 """
 
 from __future__ import annotations
@@ -35,17 +43,30 @@ class ExpertConfig:
     net_arch: tuple[int, ...] = (256, 256)
     checkpoint_every: int = 25_000
     log_every: int = 5_000
+    ent_coef: str = "auto"  # SB3's entropy coefficient: "auto", "auto_<init>" or a fixed number
+    init_from: str | None = None  # exported expert to fine-tune (see the module docstring)
+    pad_weights: tuple[float, ...] | None = None  # training pad-sampling weights, one per pad
+    base_timesteps: int = 0  # env steps behind the init_from weights (set by train_expert)
 
     @classmethod
     def quick(cls) -> ExpertConfig:
         return cls(total_steps=1_500, learning_starts=300, batch_size=64, net_arch=(32, 32),
                    checkpoint_every=1_000, log_every=500)
 
+    @classmethod
+    def finetune(cls) -> ExpertConfig:
+        """The defaults of `ida-study train expert --init-from`: a lower learning rate, a small
+        initial entropy coefficient (the exported policy is already nearly deterministic; SB3's
+        default start at 1.0 would first push it back towards random actions) and its own buffer
+        filled by the policy."""
+        return cls(total_steps=300_000, learning_rate=1e-4, ent_coef="auto_0.01", learning_starts=10_000)
+
 
 def _make_env(cfg: ExpertConfig):
     from stable_baselines3.common.monitor import Monitor
 
-    return Monitor(GoalLunarLander(exploring_starts=cfg.exploring_starts), info_keywords=("outcome",))
+    return Monitor(GoalLunarLander(exploring_starts=cfg.exploring_starts, pad_weights=cfg.pad_weights),
+                   info_keywords=("outcome",))
 
 
 def _progress_callback(cfg: ExpertConfig, run_dir: Path):
@@ -59,13 +80,21 @@ def _progress_callback(cfg: ExpertConfig, run_dir: Path):
             self.n0 = 0
 
         def _on_training_start(self) -> None:
+            from tqdm import tqdm
+
             self.t0, self.n0 = time.time(), self.num_timesteps
+            self.bar = tqdm(total=cfg.total_steps, initial=self.num_timesteps, desc="[expert] env steps",
+                            unit="step", mininterval=30, dynamic_ncols=True)
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "outcome" in info and "episode" in info:
                     self.recent.append(info["outcome"])
             n = self.num_timesteps
+            self.bar.update(n - self.bar.n)
             if n % cfg.log_every == 0:
                 rate = (n - self.n0) / max(time.time() - self.t0, 1e-9)
                 c = Counter(self.recent)
@@ -77,6 +106,7 @@ def _progress_callback(cfg: ExpertConfig, run_dir: Path):
                 )
             if n % cfg.checkpoint_every == 0:
                 save_checkpoint(self.model, run_dir)
+                export_expert(self.model, run_dir / "exports" / f"expert_{n}.pt", cfg)
             return True
 
     return Progress()
@@ -103,6 +133,7 @@ def export_expert(model, path: Path, cfg: ExpertConfig) -> None:
         "obs_dim": 9,
         "act_dim": 2,
         "num_timesteps": int(model.num_timesteps),
+        "base_timesteps": int(cfg.base_timesteps),
         "config": asdict(cfg),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -110,19 +141,50 @@ def export_expert(model, path: Path, cfg: ExpertConfig) -> None:
     print(f"[expert] exported to {path}", flush=True)
 
 
+def _warm_sac():
+    """SAC whose warm-up steps (before ``learning_starts``) take the policy's actions, not random ones."""
+    from stable_baselines3 import SAC
+
+    class WarmSAC(SAC):
+        def _sample_action(self, learning_starts, action_noise=None, n_envs=1):
+            return super()._sample_action(0, action_noise, n_envs)
+
+    return WarmSAC
+
+
+def load_exported_weights(model, path: Path) -> dict:
+    """Copy an exported expert's actor and twin critics into an SB3 SAC of the same shape."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    arch = list(model.policy.net_arch["pi"] if isinstance(model.policy.net_arch, dict) else model.policy.net_arch)
+    if list(state["net_arch"]) != arch:
+        raise ValueError(f"{path} has hidden layers {state['net_arch']}, the model being trained {arch}")
+    model.policy.actor.load_state_dict(state["actor"])
+    model.policy.critic.load_state_dict(state["critic"])
+    model.policy.critic_target.load_state_dict(state["critic"])
+    return state
+
+
 def train_expert(cfg: ExpertConfig, run_dir: Path, out: Path) -> Path:
     from stable_baselines3 import SAC
 
     torch.set_num_threads(1)
-    env = _make_env(cfg)
     ckpt = run_dir / "model.zip"
+    meta_file = run_dir / "finetune.json"
+    if ckpt.exists() and meta_file.exists():  # a fine-tune resumes with the settings it started with
+        meta = json.loads(meta_file.read_text())
+        cfg.init_from, cfg.base_timesteps = meta["init_from"], meta["base_timesteps"]
+        cfg.pad_weights = None if meta["pad_weights"] is None else tuple(meta["pad_weights"])
+    env = _make_env(cfg)
     if ckpt.exists():
         model = SAC.load(ckpt, env=env, device="cpu")
         if (run_dir / "replay.pkl").exists():
             model.load_replay_buffer(run_dir / "replay.pkl")
         print(f"[expert] resumed from {ckpt} at step {model.num_timesteps}", flush=True)
     else:
-        model = SAC(
+        if cfg.init_from is not None:  # the architecture is the exported expert's
+            cfg.net_arch = tuple(torch.load(cfg.init_from, map_location="cpu", weights_only=False)["net_arch"])
+        algo = SAC if cfg.init_from is None else _warm_sac()
+        model = algo(
             "MlpPolicy",
             env,
             learning_rate=cfg.learning_rate,
@@ -133,10 +195,19 @@ def train_expert(cfg: ExpertConfig, run_dir: Path, out: Path) -> Path:
             train_freq=cfg.train_freq,
             gradient_steps=cfg.gradient_steps,
             policy_kwargs={"net_arch": list(cfg.net_arch)},
+            ent_coef=cfg.ent_coef if cfg.ent_coef.startswith("auto") else float(cfg.ent_coef),
             seed=cfg.seed,
             device="cpu",
             verbose=0,
         )
+        if cfg.init_from is not None:
+            base = load_exported_weights(model, Path(cfg.init_from))
+            cfg.base_timesteps = int(base.get("num_timesteps", 0)) + int(base.get("base_timesteps", 0))
+            run_dir.mkdir(parents=True, exist_ok=True)
+            meta_file.write_text(json.dumps({"init_from": str(cfg.init_from), "base_timesteps": cfg.base_timesteps,
+                                             "pad_weights": cfg.pad_weights}))
+            print(f"[expert] fine-tuning {cfg.init_from} ({cfg.base_timesteps} steps trained before)",
+                  flush=True)
         env.reset(seed=cfg.seed)
     remaining = cfg.total_steps - model.num_timesteps
     if remaining > 0:

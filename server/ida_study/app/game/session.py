@@ -159,7 +159,7 @@ class GameSession:
             condition_id=spec.condition_id,
             mode=spec.mode,
             gamma=float(spec.gamma) if spec.mode != "pilot" else None,
-            goal_space=spec.goal_space if spec.mode == "ida" else None,
+            goal_space=spec.goal_space if spec.mode in ("ida", "mlp_ia") else None,
             seed=self.episode_seed,
             pad_x=out.pad_x,
             steps=0,

@@ -1,0 +1,126 @@
+"""Behaviour-clone the MLP copilot on goal-masked expert demonstrations.
+
+The demonstrations are (goal-masked state, expert action) pairs (`ida-study train demos`, the same
+file the diffusion copilot trains on). The network's second input is a *pilot* action, which the
+demonstrations do not have, so each training pair gets one synthetic pilot action made from the
+expert's, from a mixture of the surrogate pilots' corruptions (``corruption``):
+
+- ``noise`` (probability 0.4): the expert's action plus Gaussian noise, its standard deviation
+  drawn uniformly from [0, 1] per pair (an imprecise pilot);
+- ``random`` (0.3): a uniform random action (the noisy pilot while corrupted);
+- ``lag`` (0.3): the expert's action k pairs earlier, k uniform in 1..10 (the laggy pilot while
+  corrupted; the pairs are stored in episode order, so a few pairs near episode boundaries get
+  another episode's action).
+
+The target is the expert's action (mean-squared error). Checkpoints every ``checkpoint_every``
+steps into ``run_dir`` and resumes from there; reports the loss on a held-out 2 % of the pairs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+from tqdm import tqdm
+
+from ida_study.baselines import MLPCopilot
+
+
+@dataclass
+class MLPCopilotConfig:
+    steps: int = 15_000
+    batch_size: int = 1024
+    lr: float = 1e-3
+    seed: int = 0
+    holdout: float = 0.02
+    hidden: tuple[int, ...] = (256, 256)
+    corruption: tuple[float, float, float] = (0.4, 0.3, 0.3)  # noise, random, lag
+    max_lag: int = 10
+    checkpoint_every: int = 2_500
+    log_every: int = 1_000
+
+    @classmethod
+    def quick(cls) -> MLPCopilotConfig:
+        return cls(steps=60, batch_size=64, hidden=(32, 32), checkpoint_every=30, log_every=20)
+
+
+def pilot_actions(actions: torch.Tensor, idx: torch.Tensor, cfg: MLPCopilotConfig,
+                  gen: torch.Generator) -> torch.Tensor:
+    """Synthetic pilot actions for demonstration rows ``idx`` (the mixture in the module docstring)."""
+    a = actions[idx]
+    n = idx.shape[0]
+    kind = torch.multinomial(torch.tensor(cfg.corruption, dtype=torch.float32), n, replacement=True, generator=gen)
+    sd = torch.rand(n, 1, generator=gen)
+    noisy = (a + sd * torch.randn(a.shape, generator=gen)).clamp(-1.0, 1.0)
+    random = torch.rand(a.shape, generator=gen) * 2 - 1
+    lag = torch.randint(1, cfg.max_lag + 1, (n,), generator=gen)
+    lagged = actions[(idx - lag).clamp_min(0)]
+    return torch.where((kind == 0)[:, None], noisy, torch.where((kind == 1)[:, None], random, lagged))
+
+
+def _heldout(model: MLPCopilot, s, a, idx, all_actions, cfg: MLPCopilotConfig) -> float:
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    with torch.no_grad():
+        return float(F.mse_loss(model.forward(s, pilot_actions(all_actions, idx, cfg, gen)), a).item())
+
+
+def train_mlp_copilot(demos: Path, cfg: MLPCopilotConfig, run_dir: Path, out: Path) -> dict:
+    torch.set_num_threads(1)
+    data = np.load(demos)
+    states = torch.from_numpy(data["states"])
+    actions = torch.from_numpy(data["actions"])
+    n = len(states)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed))
+    n_hold = max(1, int(cfg.holdout * n))
+    hold, train = perm[:n_hold], perm[n_hold:]
+
+    torch.manual_seed(cfg.seed)
+    model = MLPCopilot(cfg.hidden)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.steps, eta_min=cfg.lr * 0.05)
+    step = 0
+    ckpt = run_dir / "mlp_copilot_ckpt.pt"
+    if ckpt.exists():
+        st = torch.load(ckpt, weights_only=False)
+        model.net.load_state_dict(st["net"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        step = st["step"]
+        print(f"[mlp-copilot] resumed from {ckpt} at step {step}", flush=True)
+    gen = torch.Generator().manual_seed(cfg.seed + 1000 + step)
+    t0, running = time.time(), []
+    model.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc="[mlp-copilot] steps", unit="step", mininterval=5)
+    while step < cfg.steps:
+        idx = train[torch.randint(0, len(train), (cfg.batch_size,), generator=gen)]
+        pred = model.forward(states[idx], pilot_actions(actions, idx, cfg, gen))
+        loss = F.mse_loss(pred, actions[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        bar.update(1)
+        running.append(loss.item())
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            tqdm.write(f"[mlp-copilot] step {step:>6d}/{cfg.steps}  train mse {np.mean(running):.4f}  held-out "
+                       f"{_heldout(model, states[hold], actions[hold], hold, actions, cfg):.4f}  "
+                       f"({time.time() - t0:.0f} s)")
+            running = []
+        if step % cfg.checkpoint_every == 0:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            torch.save({"net": model.net.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "step": step}, run_dir / "tmp.pt")
+            (run_dir / "tmp.pt").replace(ckpt)
+    bar.close()
+    model.eval()
+    summary = {"steps": step, "pairs": int(n),
+               "heldout_mse": _heldout(model, states[hold], actions[hold], hold, actions, cfg),
+               "config": asdict(cfg)}
+    model.save(out, extra={"training": summary})
+    print(f"[mlp-copilot] wrote {out}: held-out mse {summary['heldout_mse']:.4f}", flush=True)
+    return summary
