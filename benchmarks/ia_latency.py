@@ -4,7 +4,10 @@ For each batch size (sessions decided together) and goal-space size (9 pads, the
 100,000, the paper's largest), times `Controller.decide` in IDA mode and IA alone, and reports each
 as milliseconds and as a ratio to one bare Lunar Lander env step measured in the same run.
 
-    python benchmarks/ia_latency.py --out docs/results/ia_latency.md
+    python benchmarks/ia_latency.py --out docs/results/ia_latency.md --plot docs/results/ia_latency.png
+
+``--plot`` draws decision latency against the number of faux goals (log-log), one line per batch
+size, as in the paper's latency figure.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--max-rows", type=int, default=100_000, help="skip cells with more session x goal rows")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--plot", type=Path, default=None, help="PNG of latency against the number of goals")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     ctrl = load_controller()
@@ -84,7 +88,38 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text)
+    if args.plot:
+        plot(rows, env_s, args.plot)
     return 0
+
+
+def plot(rows: list[tuple], env_s: float, path: Path) -> None:
+    """Decision latency (IDA decide and IA alone) against the number of goals, per batch size."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    for b in sorted({r[0] for r in rows}):
+        cells = [r for r in rows if r[0] == b]
+        goals = [r[1] for r in cells]
+        ax.plot(goals, [r[2] for r in cells], "o-", label=f"IDA decision, {b} session{'s' * (b > 1)}")
+        ax.plot(goals, [r[3] for r in cells], "s--", alpha=0.7, label=f"IA alone, {b} session{'s' * (b > 1)}")
+    ax.axhline(20.0, color="grey", lw=0.8, ls=":")
+    ax.text(min(r[1] for r in rows), 22.0, "one step at 50 steps/s (20 ms)",
+            color="grey", fontsize=8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("number of goals (9 = the pads; more = faux goals)")
+    ax.set_ylabel("wall time per decision (ms, 1 CPU thread)")
+    ax.set_title(f"IDA decision latency on this CPU (bare env step {1e6 * env_s:.0f} µs)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -32,8 +32,8 @@ from ida_study.pilots import make_pilot
 
 @dataclass
 class PenaltyConfig:
-    transitions: int = 400_000
-    penalty: float = 0.5  # reward cost of one takeover step
+    transitions: int = 300_000
+    penalty: float = 1.0  # reward cost of one takeover step (tuned: docs/model_card.md)
     pilots: tuple[str, ...] = ("noisy", "laggy", "expert")
     n_envs: int = 30
     gamma: float = 0.99
