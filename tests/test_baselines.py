@@ -224,3 +224,18 @@ def test_table_with_chosen_pilots_and_modes(tmp_path):
     with pytest.raises(SystemExit):
         main(["eval", "--table", str(out), "--modes", "pilot,bogus"])
 
+
+
+def test_latency_benchmark_writes_its_table_and_plot(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "ia_latency.py"
+    spec = importlib.util.spec_from_file_location("ia_latency", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out, png = tmp_path / "lat.md", tmp_path / "lat.png"
+    assert bench.main(["--batches", "1", "--goals", "9", "100", "--repeats", "2", "--out", str(out),
+                       "--plot", str(png)]) == 0
+    assert "| 1 | 100 |" in out.read_text()
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
