@@ -239,3 +239,34 @@ def test_latency_benchmark_writes_its_table_and_plot(tmp_path):
                        "--plot", str(png)]) == 0
     assert "| 1 | 100 |" in out.read_text()
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("mode", ["mlp_copilot", "mlp_ia", "penalty"])
+def test_live_game_episode_in_each_baseline_mode(tmp_path, shipped, mode):
+    """One episode over the real websocket in each baseline mode; the stored steps say what ran."""
+    from fastapi.testclient import TestClient
+    from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
+    from ida_study.app.main import create_app
+    from ida_study.app.models import Episode, Step
+    from sqlalchemy import create_engine, select
+    from sqlalchemy.orm import Session
+
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    app = create_app(settings, controller=shipped, blocks=FixedBlocks(spec(mode, n_episodes=1, countdown_s=0.3)),
+                     study=False, outcome_s=0.0)
+    with TestClient(app) as client, client.websocket_connect(f"/ws/game/{token}") as ws:
+        assert ws.receive_json()["type"] == "hello"
+        run = run_episode_over(ws, main=0.2, side=0.0)
+    with Session(create_engine(settings.db)) as s:
+        ep = s.scalars(select(Episode)).one()
+        assert ep.mode == mode and ep.outcome == run["outcome"]["outcome"]
+        assert ep.goal_space == ("pads" if mode == "mlp_ia" else None)
+        steps = s.scalars(select(Step).where(Step.episode_id == ep.id).order_by(Step.t)).all()
+        assert steps and all(st.copilot_main is not None for st in steps)
+        for st in steps:
+            took = mode == "mlp_copilot" or st.intervened
+            expected = (st.copilot_main, st.copilot_side) if took else (st.pilot_main, st.pilot_side)
+            assert (st.exec_main, st.exec_side) == pytest.approx(expected)
+            assert (st.advantage is not None) == (mode == "mlp_ia")
+        assert ep.interventions == sum(st.intervened for st in steps)
