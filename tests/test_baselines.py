@@ -57,6 +57,9 @@ def test_missing_inputs_of_the_baseline_commands_say_what_to_run(tmp_path, capsy
     with pytest.raises(SystemExit):
         main(["train", "expert", "--quick", "--pad-weights", "1,2,3"])
     assert "9 non-negative numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "mlp-copilot", "--quick", "--corruption", "1,2"])
+    assert "noise,random,lag" in capsys.readouterr().err
 
 
 def test_synthetic_pilot_actions_mix_the_three_corruptions():

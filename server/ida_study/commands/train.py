@@ -50,6 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--out", type=Path, default=WEIGHTS_DIR / "mlp_copilot.pt")
     m.add_argument("--steps", type=int, help="gradient steps (default 15000)")
     m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--corruption", type=_corruption, default=None,
+                   help="synthetic pilot-action mixture: probabilities of noise,random,lag (default 0.4,0.3,0.3)")
     m.add_argument("--quick", action="store_true")
     m.set_defaults(func=_mlp_copilot)
 
@@ -137,11 +139,23 @@ def _copilot(args) -> int:
     return 0
 
 
+def _corruption(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or min(values) < 0 or sum(values) <= 0:
+        raise argparse.ArgumentTypeError(f"--corruption must be 3 non-negative numbers (noise,random,lag), got {text!r}")
+    return values
+
+
 def _mlp_copilot(args) -> int:
     from ida_study.train.mlp_copilot import MLPCopilotConfig, train_mlp_copilot
 
     cfg = MLPCopilotConfig.quick() if args.quick else MLPCopilotConfig()
     cfg.seed = args.seed
+    if args.corruption is not None:
+        cfg.corruption = args.corruption
     if args.steps:
         cfg.steps = args.steps
     if not args.demos.exists():
