@@ -42,7 +42,7 @@ from ida_study.study.flow import (
     https_url,
 )
 
-Mode = Literal["pilot", "copilot", "ida"]
+Mode = Literal["pilot", "copilot", "ida", "mlp_copilot", "mlp_ia", "penalty"]  # ida_study.control.MODES
 SLUG = r"^[A-Za-z0-9_.-]+$"
 
 
