@@ -30,6 +30,8 @@ from ida_analysis.stats import AnalysisError
 DEFAULT_SKILL: dict[str, dict[str, tuple[float, float]]] = {
     "noisy": {"p_on": (0.05, 0.3)},
     "laggy": {"p_on": (0.05, 0.3)},
+    # the human-like pilot's aim and key noise around its calibrated 0.15 (pilots.HUMAN_DEFAULTS)
+    "human": {"aim_sd": (0.05, 0.3), "key_sd": (0.05, 0.3)},
 }
 
 
