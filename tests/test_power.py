@@ -156,7 +156,8 @@ def test_simulated_participants_fly_the_real_physics(tmp_path, capsys):
     conditions through the vectorised engine; the episodes are cached and reused."""
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "plan"
-    args = ["plan", "--simulate", "--protocol-file", str(root / "study_protocols" / "demo.yaml"), "--pool", "4",
+    args = ["plan", "--simulate", "--pilot", "noisy", "--protocol-file", str(root / "study_protocols" / "demo.yaml"),
+            "--pool", "4",
             "--episodes", "2", "--step-limit", "80", "--n", "4", "6", "--simulations", "20", "--seed", "5",
             "--measure", "mean_return", "--measure", "mean_length", "--out", str(out)]
     assert main(args) == 0
@@ -225,7 +226,22 @@ def test_bad_simulation_input_is_a_clear_error(tmp_path, capsys, args, message):
 
 
 def test_unknown_pilot_parameter_is_a_clear_error(tmp_path, capsys):
-    assert main(["plan", "--simulate", "--skill", "courage=0:1", "--pool", "2", "--episodes", "1",
+    assert main(["plan", "--simulate", "--pilot", "noisy", "--skill", "courage=0:1", "--pool", "2", "--episodes", "1",
                  "--step-limit", "10", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "--pilot noisy with skill {'courage'" in err and "courage" in err and "Traceback" not in err
+
+
+def test_the_human_like_pilot_is_the_default_with_its_own_skill(tmp_path, capsys):
+    """Without --pilot, participants are human-like pilots whose aim and key noise vary between them."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "plan"
+    assert main(["plan", "--simulate", "--protocol-file", str(root / "study_protocols" / "demo.yaml"), "--pool", "3",
+                 "--episodes", "1", "--step-limit", "40", "--n", "3", "--simulations", "10", "--seed", "2",
+                 "--measure", "mean_return", "--out", str(out)]) == 0
+    eps = pd.read_csv(out / "simulated_episodes.csv")
+    for name in ("skill_aim_sd", "skill_key_sd"):
+        per = eps.groupby("participant_id")[name].agg(["nunique", "first"])
+        assert (per["nunique"] == 1).all() and per["first"].nunique() == 3
+        assert per["first"].between(0.05, 0.3).all()
+    assert "human pilot" in json.loads((out / "plan.json").read_text())["source"]

@@ -310,7 +310,7 @@ def test_a_protocol_with_several_mistakes_is_reported_whole(tmp_path: Path, caps
         return next(i for i, line in enumerate(file_lines, start=1) if needle in line)
 
     expected = [
-        ("conditions[1].mode", "'pilot', 'copilot' or 'ida'", line_of("mode: copilt")),
+        ("conditions[1].mode", "'pilot', 'copilot', 'ida', 'mlp_copilot', 'mlp_ia' or 'penalty'", line_of("mode: copilt")),
         ("conditions[2].label", "label 'B' is used by more than one condition", line_of("label: B") + 4),
         ("episodes_per_blok", "unknown field", line_of("episodes_per_blok")),
         ("flow", "exactly one blocks page", line_of("flow:")),
