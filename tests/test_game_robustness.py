@@ -179,7 +179,7 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
     was saved but whose end was not. The next connect repairs both from the database alone."""
     from datetime import UTC, datetime
 
-    from ida_study.app.models import Block
+    from ida_study.app.models import STEP_FIELDS, Block
 
     settings = settings_for(tmp_path)
     (pid_a, token_a), (pid_b, token_b) = add_participants(settings.db, 2)
@@ -191,8 +191,14 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
         blocks = {b.participant_id: b.id for b in s.scalars(select(Block))}
         common = dict(index_in_block=0, condition_id="cond_pilot", mode="pilot", seed=7, pad_x=0.0,
                       started_at=datetime.now(UTC))
-        s.add(Episode(participant_id=pid_a, block_id=blocks[pid_a], **common))  # open: the crash
+        crashed = Episode(participant_id=pid_a, block_id=blocks[pid_a], **common)  # open: the crash
+        s.add(crashed)
         s.add(Episode(participant_id=pid_b, block_id=blocks[pid_b], outcome="landed", steps=0, **common))
+        s.flush()
+        for t in range(12):  # the steps it stored before the crash
+            s.add(Step(episode_id=crashed.id, **{**dict.fromkeys(STEP_FIELDS, 0.0), "t": t, "intervened": False,
+                                                 "input_seq": t, "server_ts": 1.7e9 + t / 50}))
+        crashed_id = crashed.id
     fixed = FixedBlocks(spec("pilot", n_episodes=1, steps_per_second=200))
     app = create_app(settings, controller=controller, blocks=fixed, study=False, outcome_s=0.0)
     with TestClient(app) as client:
@@ -209,6 +215,7 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
         outcomes = [e.outcome for e in s.scalars(select(Episode).where(Episode.participant_id == pid_a)
                                                   .order_by(Episode.id))]
         assert outcomes[0] == "aborted" and outcomes[1] != "aborted" and len(outcomes) == 2
+        assert s.get(Episode, crashed_id).steps == 12  # its real step count, from its rows
         assert all(b.ended_at is not None for b in s.scalars(select(Block)))
 
 

@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 from ida_study.app.config import Settings
 from ida_study.app.db import init_db, make_engine
 from ida_study.app.game.hub import BlockSource, GameHub
+from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.routes import game
@@ -82,6 +83,7 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.torch_threads)  # inference runs in the tick; leave cores to I/O
+        recover(engine)  # rows an unclean stop left open, closed before the first connection
         writer = GameWriter(engine).start()
         sim, owned = open_simulation(settings, controller)
         hub = GameHub(writer, sim, blocks, outcome_s=outcome_s)

@@ -34,13 +34,13 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from ida_study.app.game.messages import PilotInput
+from ida_study.app.game.recovery import ABORTED, close_open_episodes
 from ida_study.app.game.sim import ResetIn, ResetOut, SimSpec, StepIn, StepOut
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
 from ida_study.app.models import STEP_FIELDS, Block, Connection, Episode
 from ida_study.envs import CHUNK_W, N_CHUNKS, H, W
 from ida_study.study.blockspec import BlockSpec
 
-ABORTED = "aborted"
 _KEYS = itertools.count(1)  # simulator keys: unique per GameSession of the process
 
 
@@ -292,10 +292,7 @@ def open_block(participant_id: int, spec: BlockSpec) -> Callable[[Session], tupl
                           condition_id=spec.condition_id, label=spec.label, n_episodes=spec.n_episodes)
             session.add(block)
             session.flush()
-        session.execute(
-            update(Episode).where(Episode.block_id == block.id, Episode.outcome.is_(None))
-            .values(outcome=ABORTED, ended_at=_now())
-        )
+        close_open_episodes(session, Episode.block_id == block.id)  # steps counted from their rows
         completed = int(session.scalar(
             select(func.count()).select_from(Episode)
             .where(Episode.block_id == block.id, Episode.outcome.is_not(None), Episode.outcome != ABORTED)

@@ -38,7 +38,6 @@ from starlette.background import BackgroundTask
 from ida_study.app.models import (
     Answer,
     Block,
-    Connection,
     Episode,
     Link,
     Participant,
@@ -47,8 +46,8 @@ from ida_study.app.models import (
 )
 from ida_study.export import export_zip
 from ida_study.study import journey
-from ida_study.study.assignment import _as_utc
-from ida_study.study.counterbalance import block_sequence, order_table
+from ida_study.study.assignment import Presence, as_utc, order_fill
+from ida_study.study.counterbalance import order_table
 from ida_study.study.links import create_single_links, link_path, open_link_for
 from ida_study.study.protocol import protocol_from_snapshot
 from ida_study.study.setup import StudyContext
@@ -142,12 +141,12 @@ def logout() -> Response:
 
 
 def _iso(ts: datetime | None) -> str | None:
-    return None if ts is None else _as_utc(ts).isoformat()
+    return None if ts is None else as_utc(ts).isoformat()
 
 
 def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[str, Any]]:
     participants = list(session.scalars(select(Participant).order_by(Participant.id)))
-    connected = set(session.scalars(select(Connection.participant_id).where(Connection.closed_at.is_(None))))
+    presence = Presence.load(session)
     blocks = session.execute(select(Block.id, Block.participant_id, Block.kind, Block.index)).all()
     block_key = {b.id: (b.participant_id, b.kind, b.index) for b in blocks}
     per_block: Counter = Counter()
@@ -176,8 +175,8 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
             "n_blocks": len(p.condition_order),
             "condition_order": p.condition_order,
             "protocol_version_id": p.protocol_version_id,
-            "connected": p.id in connected,
-            "stale": p.status == "active" and _as_utc(p.last_seen_at) < stale_cutoff and p.id not in connected,
+            "connected": p.id in presence.connected,
+            "stale": presence.is_stale(p, stale_cutoff),
             "created_at": _iso(p.created_at),
             "last_seen_at": _iso(p.last_seen_at),
             "completed_at": _iso(p.completed_at),
@@ -230,19 +229,13 @@ def overview(request: Request) -> JSONResponse:
                 "created_at": _iso(link.created_at), "used_at": _iso(link.used_at), "participant_id": used_by.get(link.id),
             })
         participants = _participant_rows(session, study, now)
-    table = order_table(protocol)
+        fill = order_fill(session, protocol, study.settings.stale_after_s, now)
     label = {c.id: c.label for c in protocol.conditions}
-    orders = []
-    for i, order in enumerate(table):
-        seq = block_sequence(order, protocol.blocks_per_condition, protocol.block_repeat)
-        mine = [p for p in participants if p["condition_order"] == seq and p["status"] in ("active", "completed", "abandoned")]
-        completed = sum(p["status"] == "completed" for p in mine)
-        active = sum(p["status"] == "active" and not p["stale"] for p in mine)
-        orders.append({
-            "order_index": i, "conditions": order, "labels": [label[c] for c in order],
-            "completed": completed, "active": active, "stale": len(mine) - completed - active,
-            "filled": completed + active,
-        })
+    orders = [
+        {"order_index": i, "conditions": order, "labels": [label[c] for c in order],
+         "completed": row.completed, "active": row.active, "stale": row.stale, "filled": row.filled}
+        for i, (order, row) in enumerate(zip(order_table(protocol), fill, strict=True))
+    ]
     status_counts = Counter(p["status"] for p in participants)
     return JSONResponse({
         "now": now.isoformat(),
