@@ -7,6 +7,7 @@ import asyncio
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -199,3 +200,44 @@ def test_tick_statistics_split_late_ticks_by_cause():
     summary = stats.summary()
     assert summary["ticks"] == 3 and summary["late_ticks"] == 2 and summary["late_lane_busy"] == 1
     assert summary["lateness_ms_p50"] == pytest.approx(20.0) and summary["batch_mean"] == 25
+
+
+def _alive(pid: int) -> bool:
+    """Running (not gone, not a zombie waiting for its new parent to reap it)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("busy", [False, True], ids=["idle", "mid-call"])
+def test_a_worker_exits_within_a_second_of_its_parents_sigkill(tmp_path, busy):
+    """The server killed with SIGKILL: its worker (waiting for a request, or in the middle of one)
+    notices within a second and exits."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, threading, time\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from ida_study.inference import WorkerProcess\n"
+        "from worker_support import Echo\n"
+        "w = WorkerProcess(Echo, timeout_s=120).start()\n"
+        f"if {busy}: threading.Thread(target=w.call, args=('hang', 100), daemon=True).start()\n"
+        "print(w.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        assert _alive(child)
+        time.sleep(0.3)  # the call is under way
+        parent.kill()
+        parent.wait(10)
+        t0 = time.monotonic()
+        while _alive(child) and time.monotonic() - t0 < 5:
+            time.sleep(0.02)
+        waited = time.monotonic() - t0
+        assert not _alive(child) and waited < 1.0, f"worker still running {waited:.2f} s after its parent died"
+    finally:
+        parent.kill()

@@ -15,6 +15,8 @@ the server keeps serving. The game uses it for its `Simulator` (`ida_study.app.g
   a fresh child (whose object starts from scratch: state in the old one is gone).
 - `call_async` awaits the answer on the event loop instead of blocking a thread.
 - Calls are serialised by a lock: one request in flight at a time.
+- A child exits within `PARENT_CHECK_S` of its parent's death, even mid-computation or while
+  starting (`_exit_with_parent`), so a server killed with SIGKILL leaves no worker behind.
 """
 
 from __future__ import annotations
@@ -47,8 +49,34 @@ def _portable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple, torch_threads: int) -> None:
+PARENT_CHECK_S = 0.1  # how often a worker looks whether its server is still alive
+
+
+def _exit_with_parent(parent_pid: int, every_s: float = PARENT_CHECK_S) -> None:
+    """Exit this process within ``every_s`` of ``parent_pid``'s death (a daemon thread).
+
+    The pipe's EOF tells a worker waiting for a request that its server is gone, but not one busy
+    starting up (loading torch and the weights) or computing; a server killed with SIGKILL must
+    not leave its workers running. Linux's PR_SET_PDEATHSIG is not used: it fires when the parent
+    *thread* that started the child ends (the server restarts workers from a thread pool), not the
+    process. An orphan is re-parented, so its parent pid changes.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(every_s)
+        os._exit(0)
+
+    if os.getppid() != parent_pid:
+        os._exit(0)
+    threading.Thread(target=watch, name="ida-parent-watch", daemon=True).start()
+
+
+def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple, torch_threads: int,
+                 parent_pid: int | None = None) -> None:
     """The child: build the object, then answer method calls until told to stop or orphaned."""
+    if parent_pid is not None:
+        _exit_with_parent(parent_pid)
     # Ctrl+C in a terminal reaches the whole process group: the parent decides when the worker
     # stops (it sends None, or its end of the pipe closes), so the child ignores it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -120,7 +148,8 @@ class WorkerProcess:
 
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=_worker_main, args=(child, self.factory, self.args, self.torch_threads),
+        proc = self._ctx.Process(target=_worker_main,
+                                 args=(child, self.factory, self.args, self.torch_threads, os.getpid()),
                                  name="ida-inference", daemon=True)
         t0 = time.monotonic()
         proc.start()
