@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from ida_study.app.config import Settings
-from ida_study.app.models import Connection, Participant
+from ida_study.app.models import AdminSession, Connection, Participant
 from ida_study.app.routes import admin as admin_routes
 from ida_study.study.setup import ensure_admin_token, startup_message
 from sqlalchemy import select
@@ -57,21 +57,111 @@ def test_admin_routes_reject_missing_and_wrong_credentials(tmp_path: Path, metho
     assert r.status_code == 200, (method, path, r.status_code, r.text)
 
 
-def test_login_sets_cookie_and_dashboard_loads(tmp_path: Path) -> None:
-    app, _study = make_app(tmp_path)
+def test_login_starts_a_server_side_session_and_logout_revokes_it(tmp_path: Path) -> None:
+    app, study = make_app(tmp_path)
     client = client_for(app)
     r = client.get("/admin")
     assert r.status_code == 401 and "Sign in" in r.text
     r = client.post("/admin/login", data={"token": "nope"})
     assert r.status_code == 403 and "not valid" in r.text
-    r = client.post("/admin/login", data={"token": ADMIN})
+    r = client.post("/admin/login", data={"token": ADMIN}, headers={"Origin": "http://testserver"})
     assert r.status_code == 303 and r.headers["location"] == "/admin"
-    assert "httponly" in r.headers["set-cookie"].lower() and "samesite=strict" in r.headers["set-cookie"].lower()
+    cookie = r.headers["set-cookie"].lower()
+    assert "httponly" in cookie and "samesite=strict" in cookie and "secure" not in cookie  # plain http here
+    session_id = client.cookies.get("ida_admin")
+    assert session_id and ADMIN not in session_id and len(session_id) >= 40  # a random id, not the token
+    with study.sessions() as session:
+        row = session.scalars(select(AdminSession)).one()
+        assert row.id_hash != session_id and row.revoked_at is None  # only its hash is stored
+        lifetime = row.expires_at - row.created_at
+        assert abs(lifetime.total_seconds() - study.settings.admin_session_s) < 1
     r = client.get("/admin")
     assert r.status_code == 200 and "admin.js" in r.text
     assert client.get("/api/admin/overview").status_code == 200
-    client.post("/admin/logout")
+    r = client.post("/admin/logout", headers={"Origin": "http://testserver"})
+    assert r.status_code == 303
+    assert client.get("/api/admin/overview").status_code == 401  # the cookie is gone ...
+    client.cookies.set("ida_admin", session_id)
+    assert client.get("/api/admin/overview").status_code == 403  # ... and revoked on the server
+    with study.sessions() as session:
+        assert session.scalars(select(AdminSession)).one().revoked_at is not None
+
+
+def test_a_token_in_the_url_signs_nobody_in(tmp_path: Path) -> None:
+    app, _study = make_app(tmp_path)
+    client = client_for(app)
+    r = client.get(f"/admin/login?token={ADMIN}")
+    assert r.status_code == 400 and "not supported" in r.text and ADMIN not in r.text
+    assert "set-cookie" not in r.headers and not client.cookies
     assert client.get("/api/admin/overview").status_code == 401
+
+
+def test_an_expired_session_is_refused(tmp_path: Path) -> None:
+    app, study = make_app(tmp_path, admin_session_s=0.5)
+    client = client_for(app)
+    assert client.post("/admin/login", data={"token": ADMIN}).status_code == 303
+    assert client.get("/api/admin/overview").status_code == 200
+    with study.sessions() as session, session.begin():  # as if the half second had passed
+        row = session.scalars(select(AdminSession)).one()
+        row.expires_at = row.created_at
+    r = client.get("/admin")
+    assert r.status_code == 403 and "expired" in r.text
+    assert client.get("/api/admin/overview").status_code == 403
+
+
+def test_cookie_authenticated_posts_must_come_from_this_site(tmp_path: Path) -> None:
+    app, study = make_app(tmp_path)
+    client = client_for(app)
+    pid_token = enrol(client, study, "P1")
+    assert pid_token
+    assert client.post("/admin/login", data={"token": ADMIN}, headers={"Origin": "https://evil.example"}).status_code == 403
+    assert not client.cookies
+    assert client.post("/admin/login", data={"token": ADMIN}).status_code == 303
+    body = {"n": 1}
+    assert client.post("/api/admin/links", json=body, headers={"Origin": "https://evil.example"}).status_code == 403
+    assert client.post("/api/admin/links", json=body, headers={"Referer": "https://evil.example/x"}).status_code == 403
+    assert client.post("/api/admin/links", json=body).status_code == 403  # a cookie alone: no Origin, no Referer
+    assert client.post("/api/admin/links", json=body, headers={"Origin": "http://testserver"}).status_code == 200
+    assert client.post("/api/admin/links", json=body,
+                       headers={"Referer": "http://testserver/admin"}).status_code == 200
+    assert client.post("/admin/logout", headers={"Origin": "https://evil.example"}).status_code == 403
+    assert client.get("/api/admin/overview").status_code == 200  # still signed in
+    client.cookies.clear()
+    # scripts with the bearer token send no Origin and need none
+    assert client.post("/api/admin/links", json=body, headers=AUTH).status_code == 200
+
+
+@pytest.mark.parametrize("path", ["/api/admin/participants/{}", "/api/admin/versions/{}",
+                                  "/api/admin/participants/{}/exclude", "/api/admin/episodes/{}/replay"])
+@pytest.mark.parametrize("row_id", [2**63, 2**63 - 1, 2**64 + 5, 0, -1, -(2**63) - 1, 10**40])
+def test_out_of_range_ids_answer_404(tmp_path: Path, path: str, row_id: int) -> None:
+    from ida_study.app.routes import game
+
+    app, study = make_app(tmp_path)
+    app.include_router(game.router)
+    app.state.engine = study.engine
+    client = client_for(app)
+    url = path.format(row_id)
+    if url.endswith("exclude"):
+        r = client.post(url, json={"reason": "x"}, headers=AUTH)
+    else:
+        r = client.get(url, headers=AUTH)
+    assert r.status_code == 404 and "error" in r.json(), (url, r.status_code, r.text)
+
+
+def test_openapi_documents_bodies_and_error_answers(tmp_path: Path) -> None:
+    app, _study = make_app(tmp_path)
+    spec = client_for(app).get("/openapi.json").json()
+    exclude = spec["paths"]["/api/admin/participants/{participant_id}/exclude"]["post"]
+    assert exclude["requestBody"]["required"] is True
+    ref = exclude["requestBody"]["content"]["application/json"]["schema"]["$ref"].rsplit("/", 1)[1]
+    assert spec["components"]["schemas"][ref]["required"] == ["reason"]
+    assert {"401", "403", "404", "409", "422"} <= set(exclude["responses"])
+    links = spec["paths"]["/api/admin/links"]["post"]
+    assert "requestBody" in links and {"401", "403", "422"} <= set(links["responses"])
+    assert "404" in spec["paths"]["/api/admin/versions/{version_id}"]["get"]["responses"]
+    r = client_for(app).post("/api/admin/links", json={"n": "many"}, headers=AUTH)
+    assert r.status_code == 422 and r.json()["error"].startswith("invalid request body: n:")
 
 
 def test_overview_shows_live_progress(tmp_path: Path) -> None:
@@ -145,7 +235,7 @@ def test_generated_admin_token_is_stored_privately_and_reused(tmp_path: Path) ->
     assert ensure_admin_token(Settings(db=s.db, admin_token="from-env"))[0] == "from-env"
 
 
-def test_startup_message_prints_generated_token(tmp_path: Path) -> None:
+def test_startup_message_names_the_token_file_not_the_token(tmp_path: Path) -> None:
     from ida_study.app.db import make_engine
     from ida_study.study.setup import open_study
     from study_support import DEMO
@@ -153,7 +243,8 @@ def test_startup_message_prints_generated_token(tmp_path: Path) -> None:
     s = Settings(db=f"sqlite:///{tmp_path / 'y.db'}", protocol=DEMO)
     study = open_study(s, make_engine(s.db))
     text = startup_message(study, "http://127.0.0.1:8000")
-    assert study.admin_token in text and "generated now" in text
+    assert study.admin_token not in text  # never printed: the console is often a log file
+    assert f"generated now and saved to {study.admin_token_file}" in text
     assert "http://127.0.0.1:8000/s/" in text and "http://127.0.0.1:8000/admin" in text
     study2 = open_study(s, make_engine(s.db))
     assert study2.admin_token == study.admin_token and study2.admin_token not in startup_message(study2, "http://x")

@@ -49,7 +49,9 @@ def test_serve_prints_links_that_work(tmp_path):
             lines.append(proc.stdout.readline())
         text = "".join(lines)
         link = re.search(r"open participant link: (\S+)", text).group(1)
-        token = re.search(r"admin token \(generated now, saved to .*\): (\S+)", text).group(1)
+        token_file = Path(re.search(r"admin token: generated now and saved to (\S+)", text).group(1))
+        token = token_file.read_text().strip()
+        assert token and token not in text  # the token is in the private file, never printed
         assert f"admin dashboard: http://127.0.0.1:{port}/admin" in text
         url = link.replace("{{%PROLIFIC_PID%}}", "serve-test-1")
         for _ in range(100):  # uvicorn binds just after the links are printed

@@ -23,8 +23,8 @@ class Settings(BaseSettings):
     weights_dir: Path = PACKAGE_DIR / "weights"
     # Admin token; generated, stored beside the database and printed at first start if unset.
     admin_token: str | None = None
-    # Seconds a dropped participant may take to reconnect before the session counts as idle.
-    reconnect_grace_s: float = 120.0
+    # How long a dashboard sign-in lasts (seconds); signing out ends it at once.
+    admin_session_s: float = Field(default=12 * 3600, gt=0)
     # Participants not seen for this long stop counting as active for balanced assignment.
     stale_after_s: float = 1800.0
     # Torch threads for copilot/IA inference (in the inference worker, or the server with "thread").

@@ -15,6 +15,7 @@ import torch
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from ida_study.app import http
 from ida_study.app.config import Settings
 from ida_study.app.db import init_db, make_engine
 from ida_study.app.game.hub import BlockSource, GameHub
@@ -99,6 +100,7 @@ def create_app(
                 sim.close()
 
     app = FastAPI(title="IDA Study", lifespan=lifespan)
+    http.install(app)
     app.state.settings = settings
     app.state.engine = engine
     if study:

@@ -3,7 +3,8 @@
 Nouns: a ProtocolVersion (content-hashed snapshot of a protocol file); Links handed out to
 participants; a Participant (token, assigned order, seed, journey state); their Transitions
 between journey states; Connections (websocket sessions, for disconnect logs); Blocks and their
-Episodes; every Step of every episode; Answers to questionnaire items.
+Episodes; every Step of every episode; Answers to questionnaire items; AdminSessions of the
+researchers signed in to the dashboard.
 """
 
 from __future__ import annotations
@@ -191,3 +192,19 @@ class Answer(Base):
     text: Mapped[str | None] = mapped_column(Text)  # free text, or the ranked condition id
     position: Mapped[int | None] = mapped_column(Integer)  # 0-based position shown
     answered_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AdminSession(Base):
+    """A dashboard sign-in: the browser's cookie holds a random id, the table only its sha256.
+
+    The admin token itself is never stored in a cookie. A session ends at ``expires_at`` or when
+    signed out (``revoked_at``).
+    """
+
+    __tablename__ = "admin_sessions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    id_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the cookie's id
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    user_agent: Mapped[str | None] = mapped_column(Text)

@@ -142,8 +142,9 @@ def startup_message(study: StudyContext, base_url: str) -> str:
         f"open participant link: {base_url}{open_path}",
         f"admin dashboard: {base_url}/admin",
     ]
+    # The token itself is never printed (a console is often a log file); the file is private (0600).
     if study.admin_token_created:
-        lines.append(f"admin token (generated now, saved to {study.admin_token_file}): {study.admin_token}")
+        lines.append(f"admin token: generated now and saved to {study.admin_token_file} (readable only by you)")
     elif study.admin_token_file is not None:
         lines.append(f"admin token: in {study.admin_token_file}")
     else:
@@ -153,8 +154,10 @@ def startup_message(study: StudyContext, base_url: str) -> str:
 
 def install_study(app: FastAPI, study: StudyContext) -> None:
     """Mount the participant and admin routes and attach ``study`` to ``app.state``."""
+    from ida_study.app import http
     from ida_study.app.routes import admin, participant
 
+    http.install(app)
     app.state.study = study
     app.include_router(participant.router)
     app.include_router(admin.router)

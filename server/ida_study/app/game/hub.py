@@ -35,7 +35,13 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 
-from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_message, to_pilot_input
+from ida_study.app.game.messages import (
+    BadMessage,
+    InputMessage,
+    RateWindow,
+    parse_client_message,
+    to_pilot_input,
+)
 from ida_study.app.game.session import (
     GameSession,
     Phase,
@@ -482,7 +488,7 @@ class GameHub:
     async def _receive(self, ws: WebSocket, client: _Client) -> str:
         """Apply the client's messages until it goes; returns why the connection ended."""
         bad = 0
-        window_start, in_window, warned = time.monotonic(), 0, False
+        rate = RateWindow(MAX_MESSAGES_PER_S)
         session, outbox = client.session, client.outbox
         while True:
             try:
@@ -493,17 +499,11 @@ class GameHub:
                 if outbox.closing is not None:
                     return outbox.closing[1]
                 return f"client closed (code {message.get('code')})"
-            now = time.monotonic()
-            if now - window_start >= 1.0:
-                window_start, in_window, warned = now, 0, False
-            in_window += 1
-            if in_window > MAX_MESSAGES_PER_S:  # a flood from one client must not eat everyone's ticks
-                if not warned:
-                    warned = True
+            if not rate.allow():  # a flood from one client must not eat everyone's ticks
+                if rate.warn:
                     log.warning("participant %s sends over %d messages/s; dropping the excess",
                                 session.participant_id, MAX_MESSAGES_PER_S)
-                    outbox.send({"type": "error", "error": "rate_limited",
-                                 "detail": f"more than {MAX_MESSAGES_PER_S} messages in a second; the rest were dropped"})
+                    outbox.send(rate.error())
                 continue
             try:
                 msg = parse_client_message(message.get("text"))  # None for a binary frame

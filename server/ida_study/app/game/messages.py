@@ -13,6 +13,8 @@ Server → client messages are documented in `ida_study.app.game.session` and at
 from __future__ import annotations
 
 import json
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -106,3 +108,39 @@ def parse_client_message(text: str | bytes | None) -> InputMessage | PingMessage
 def to_pilot_input(msg: InputMessage) -> PilotInput:
     """The input as the game applies it: actions clipped to [-1, 1]."""
     return PilotInput(seq=msg.seq, client_ts=msg.t, main=_clip(msg.main), side=_clip(msg.side))
+
+
+class RateWindow:
+    """At most ``limit`` messages per one-second window from one client (game and input-check
+    sockets alike): `allow()` is False for the excess, and `warn` is True once per window that
+    overflowed, so the client gets one ``rate_limited`` error, not one per dropped message."""
+
+    def __init__(self, limit: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.limit = limit
+        self.clock = clock
+        self.start = clock()
+        self.count = 0
+        self.dropped = 0  # messages dropped over the connection's life
+        self._warned = False
+
+    def allow(self) -> bool:
+        now = self.clock()
+        if now - self.start >= 1.0:
+            self.start, self.count, self._warned = now, 0, False
+        self.count += 1
+        if self.count > self.limit:
+            self.dropped += 1
+            return False
+        return True
+
+    @property
+    def warn(self) -> bool:
+        """True the first time it is read after a refusal in the current window."""
+        if self.count > self.limit and not self._warned:
+            self._warned = True
+            return True
+        return False
+
+    def error(self) -> dict:
+        return {"type": "error", "error": "rate_limited",
+                "detail": f"more than {self.limit} messages in a second; the rest were dropped"}

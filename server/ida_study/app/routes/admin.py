@@ -1,11 +1,13 @@
 """Admin routes: the dashboard and its JSON API. Every route here requires the admin token.
 
-Credentials: ``Authorization: Bearer <token>`` (scripts) or the ``ida_admin`` cookie set by the
-login form (the dashboard). Missing credentials → 401, wrong ones → 403.
+Credentials: ``Authorization: Bearer <token>`` (scripts) or the ``ida_admin`` cookie of a
+dashboard session (a random id; `AdminSession` keeps its hash and expiry). Missing credentials →
+401; wrong or expired ones, or a POST from another site (Origin/Referer) → 403.
 
-    GET  /admin                                   dashboard (a login form with 401/403 without a valid token)
-    GET|POST /admin/login                         token as query/form field → cookie → /admin
-    POST /admin/logout
+    GET  /admin                                   dashboard (a login form with 401/403 without a valid sign-in)
+    GET  /admin/login                             the sign-in form (a token in the URL signs nobody in)
+    POST /admin/login                             form field token → new session cookie → /admin
+    POST /admin/logout                            revokes the session
     GET  /api/admin/overview                      protocol, versions, links, per-order counts, participants
     GET  /api/admin/participants/{id}             one participant's transitions, blocks, episodes, answers
     GET  /api/admin/versions/{id}                 one protocol version's full text
@@ -16,26 +18,31 @@ login form (the dashboard). Missing credentials → 401, wrong ones → 403.
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import html
+import math
 import os
+import secrets
 import shutil
 import subprocess
 import sys
 import tempfile
 from collections import Counter, defaultdict
 from datetime import UTC, datetime, timedelta
-from pathlib import Path
-from typing import Annotated, Any
-from urllib.parse import parse_qs
+from pathlib import Path as FilePath
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
 
-from fastapi import APIRouter, Body, Depends, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from sqlalchemy import func, select
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import delete, func, select, update
 from starlette.background import BackgroundTask
 
+from ida_study.app.http import AUTH_ERRORS, ErrorOut, RowId, get_row
 from ida_study.app.models import (
+    AdminSession,
     Answer,
     Block,
     Episode,
@@ -53,27 +60,60 @@ from ida_study.study.protocol import protocol_from_snapshot
 from ida_study.study.setup import StudyContext
 
 router = APIRouter()
-COOKIE = "ida_admin"
+COOKIE = "ida_admin"  # holds a random session id (AdminSession), never the token
 
 
 def _study(request: Request) -> StudyContext:
     return request.app.state.study
 
 
-def _credential(request: Request) -> str | None:
-    auth = request.headers.get("authorization", "")
-    if auth.lower().startswith("bearer "):
-        return auth[7:].strip()
-    return request.cookies.get(COOKIE)
+def _hash(session_id: str) -> str:
+    return hashlib.sha256(session_id.encode()).hexdigest()
+
+
+def _session_valid(request: Request, session_id: str) -> bool:
+    if len(session_id) > 200:
+        return False
+    with _study(request).sessions() as session:
+        row = session.scalars(select(AdminSession).where(AdminSession.id_hash == _hash(session_id))).first()
+        return (row is not None and row.revoked_at is None
+                and as_utc(row.expires_at) > datetime.now(UTC))
+
+
+def same_origin(request: Request) -> bool:
+    """Whether a request that changes something comes from a page of this server: its ``Origin``
+    (else ``Referer``) header names this server's own scheme and host. A request with neither
+    (a script, not a browser) passes; the cookie-authenticated routes require one (`_check`)."""
+    origin = request.headers.get("origin")
+    if origin is None and (referer := request.headers.get("referer")):
+        parts = urlsplit(referer)
+        origin = f"{parts.scheme}://{parts.netloc}"
+    if origin is None:
+        return True
+    own = f"{request.url.scheme}://{request.url.netloc}"
+    return origin.lower() == own.lower()
 
 
 def _check(request: Request) -> int:
-    """200 if the request carries the admin token, 401 if it carries none, 403 if a wrong one."""
-    given = _credential(request)
-    if not given:
+    """200 if the request carries the admin token or a live dashboard session, 401 if it carries
+    no credentials, 403 if wrong or expired ones, or a cookie-authenticated change (POST) that does
+    not come from this server's own pages (Origin/Referer: cross-site request forgery)."""
+    auth = request.headers.get("authorization", "")
+    if auth.lower().startswith("bearer "):
+        given = auth[7:].strip()
+        expected = _study(request).admin_token
+        ok = hmac.compare_digest(given.encode(), expected.encode())
+        return 200 if ok and (request.method in ("GET", "HEAD") or same_origin(request)) else 403
+    session_id = request.cookies.get(COOKIE)
+    if not session_id:
         return 401
-    expected = _study(request).admin_token
-    return 200 if hmac.compare_digest(given.encode(), expected.encode()) else 403
+    if not _session_valid(request, session_id):
+        return 403
+    if request.method not in ("GET", "HEAD"):
+        has_origin = "origin" in request.headers or "referer" in request.headers
+        if not (has_origin and same_origin(request)):
+            return 403
+    return 200
 
 
 def require_admin(request: Request) -> None:
@@ -82,7 +122,7 @@ def require_admin(request: Request) -> None:
     if status == 401:
         raise HTTPException(401, "admin token required (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
     if status == 403:
-        raise HTTPException(403, "wrong admin token")
+        raise HTTPException(403, "wrong admin token, expired sign-in, or a request from another site")
 
 
 def _login_page(status: int, message: str) -> HTMLResponse:
@@ -93,9 +133,10 @@ def _login_page(status: int, message: str) -> HTMLResponse:
 <form method="post" action="/admin/login"><label for="token">Admin token</label>
 <input id="token" name="token" type="password" autocomplete="current-password" required>
 <button type="submit">Sign in</button></form>
-<p class="hint">The token is printed when the server starts for the first time, and kept in the
-file named there (or set IDA_STUDY_ADMIN_TOKEN).</p></main></body></html>"""
-    return HTMLResponse(body, status_code=status, headers={"WWW-Authenticate": "Bearer"} if status == 401 else None)
+<p class="hint">The token is in the file that <code>ida-study serve</code> names when it starts
+(or set IDA_STUDY_ADMIN_TOKEN).</p></main></body></html>"""
+    return HTMLResponse(body, status_code=status, headers={
+        "Cache-Control": "no-store", **({"WWW-Authenticate": "Bearer"} if status == 401 else {})})
 
 
 @router.get("/admin", include_in_schema=False)
@@ -104,36 +145,56 @@ def dashboard(request: Request) -> Response:
     if status == 401:
         return _login_page(401, "Sign in with the admin token.")
     if status == 403:
-        return _login_page(403, "That admin token is not valid. Sign in again.")
+        return _login_page(403, "That sign-in is not valid (wrong token, expired or signed out). Sign in again.")
     return FileResponse(_study(request).settings.web_dir / "admin.html", headers={"Cache-Control": "no-store"})
 
 
-def _login(request: Request, token: str) -> Response:
-    expected = _study(request).admin_token
-    if not token or not hmac.compare_digest(token.encode(), expected.encode()):
-        return _login_page(403, "That admin token is not valid.")
-    response = RedirectResponse("/admin", status_code=303)
-    response.set_cookie(COOKIE, token, httponly=True, samesite="strict", max_age=7 * 86400)
-    return response
-
-
 @router.get("/admin/login", include_in_schema=False)
-def login_get(request: Request, token: str = "") -> Response:
-    if not token:
-        return _login_page(401, "Sign in with the admin token.")
-    return _login(request, token)
+def login_get(request: Request) -> Response:
+    """The sign-in form. A token in the URL signs nobody in: it would stay in logs and history."""
+    if "token" in request.query_params:
+        return _login_page(400, "Signing in through the address is not supported (the token would be kept in "
+                                "logs and the browser history). Enter the token below.")
+    return _login_page(401, "Sign in with the admin token.")
 
 
 @router.post("/admin/login", include_in_schema=False)
 async def login_post(request: Request) -> Response:
+    """Form field ``token`` → a new server-side session (random id in an HttpOnly, SameSite=Strict
+    cookie, Secure behind https) → 303 to /admin."""
+    if not same_origin(request):
+        return _login_page(403, "Sign-in refused: the form was sent from another site.")
     form = parse_qs((await request.body()).decode("utf-8", "replace"))
-    return _login(request, (form.get("token") or [""])[0].strip())
+    token = (form.get("token") or [""])[0].strip()
+    study = _study(request)
+    if not token or not hmac.compare_digest(token.encode(), study.admin_token.encode()):
+        return _login_page(403, "That admin token is not valid.")
+    session_id = secrets.token_urlsafe(32)
+    now = datetime.now(UTC)
+    lifetime = study.settings.admin_session_s
+    with study.sessions() as session, session.begin():
+        session.execute(delete(AdminSession).where(AdminSession.expires_at < now))
+        session.add(AdminSession(id_hash=_hash(session_id), created_at=now, expires_at=now + timedelta(seconds=lifetime),
+                                 user_agent=(request.headers.get("user-agent") or "")[:500] or None))
+    response = RedirectResponse("/admin", status_code=303)
+    response.set_cookie(COOKIE, session_id, max_age=math.ceil(lifetime), path="/", httponly=True, samesite="strict",
+                        secure=request.url.scheme == "https")
+    return response
 
 
 @router.post("/admin/logout", include_in_schema=False)
-def logout() -> Response:
+def logout(request: Request) -> Response:
+    """End the dashboard session (revoked on the server: the cookie no longer works anywhere)."""
+    if not same_origin(request):
+        return _login_page(403, "Sign-out refused: the form was sent from another site.")
+    session_id = request.cookies.get(COOKIE)
+    if session_id and len(session_id) <= 200:
+        with _study(request).sessions() as session, session.begin():
+            session.execute(update(AdminSession).where(AdminSession.id_hash == _hash(session_id),
+                                                       AdminSession.revoked_at.is_(None))
+                            .values(revoked_at=datetime.now(UTC)))
     response = RedirectResponse("/admin", status_code=303)
-    response.delete_cookie(COOKIE)
+    response.delete_cookie(COOKIE, path="/", httponly=True, samesite="strict", secure=request.url.scheme == "https")
     return response
 
 
@@ -200,7 +261,7 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
     return out
 
 
-@router.get("/api/admin/overview", dependencies=[Depends(require_admin)])
+@router.get("/api/admin/overview", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
 def overview(request: Request) -> JSONResponse:
     """Everything the dashboard shows, in one poll."""
     study = _study(request)
@@ -255,12 +316,13 @@ def overview(request: Request) -> JSONResponse:
     }, headers={"Cache-Control": "no-store"})
 
 
-@router.get("/api/admin/participants/{participant_id}", dependencies=[Depends(require_admin)])
-def participant_detail(participant_id: int, request: Request) -> JSONResponse:
+@router.get("/api/admin/participants/{participant_id}", dependencies=[Depends(require_admin)],
+            responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"}})
+def participant_detail(participant_id: RowId, request: Request) -> JSONResponse:
     """One participant's whole record: transitions, blocks, episodes and answers."""
     study = _study(request)
     with study.sessions() as session:
-        p = session.get(Participant, participant_id)
+        p = get_row(session, Participant, participant_id)
         if p is None:
             return JSONResponse({"error": f"no participant with id {participant_id}"}, status_code=404)
         transitions = [
@@ -286,11 +348,12 @@ def participant_detail(participant_id: int, request: Request) -> JSONResponse:
         })
 
 
-@router.get("/api/admin/versions/{version_id}", dependencies=[Depends(require_admin)])
-def version_snapshot(version_id: int, request: Request) -> JSONResponse:
+@router.get("/api/admin/versions/{version_id}", dependencies=[Depends(require_admin)],
+            responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no protocol version with this id"}})
+def version_snapshot(version_id: RowId, request: Request) -> JSONResponse:
     """One protocol version with its full text, exactly as participants enrolled under it got it."""
     with _study(request).sessions() as session:
-        v = session.get(ProtocolVersion, version_id)
+        v = get_row(session, ProtocolVersion, version_id)
         if v is None:
             return JSONResponse({"error": f"no protocol version with id {version_id}"}, status_code=404)
         return JSONResponse({"id": v.id, "name": v.name, "version": v.version, "content_hash": v.content_hash,
@@ -308,22 +371,15 @@ class LinksIn(BaseModel):
     note: str | None = Field(default=None, max_length=500)
 
 
-def _parse(payload: Any, model: type[BaseModel]) -> BaseModel | JSONResponse:
-    try:
-        return model.model_validate(payload)
-    except ValidationError as exc:
-        problems = [f"{'.'.join(str(x) for x in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors()]
-        return JSONResponse({"error": "invalid request body: " + "; ".join(problems)}, status_code=422)
-
-
-@router.post("/api/admin/participants/{participant_id}/exclude", dependencies=[Depends(require_admin)])
-def exclude(participant_id: int, request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
-    body = _parse(payload, ExcludeIn)
-    if isinstance(body, JSONResponse):
-        return body
+@router.post("/api/admin/participants/{participant_id}/exclude", dependencies=[Depends(require_admin)],
+             responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"},
+                        409: {"model": ErrorOut, "description": "already excluded"},
+                        422: {"model": ErrorOut, "description": "no reason given, or an invalid body"}})
+def exclude(participant_id: RowId, body: ExcludeIn, request: Request) -> JSONResponse:
+    """Exclude a participant (any state, also after completion) with a reason."""
     study = _study(request)
     with study.sessions() as session:
-        p = session.get(Participant, participant_id)
+        p = get_row(session, Participant, participant_id)
         if p is None:
             return JSONResponse({"error": f"no participant with id {participant_id}"}, status_code=404)
     with study.participant_lock(p.token), study.sessions() as session:
@@ -336,11 +392,10 @@ def exclude(participant_id: int, request: Request, payload: Annotated[Any, Body(
         return JSONResponse({"ok": True, "id": p.id, "status": p.status, "excluded_reason": p.excluded_reason})
 
 
-@router.post("/api/admin/links", dependencies=[Depends(require_admin)])
-def new_links(request: Request, payload: Annotated[Any, Body()] = None) -> JSONResponse:
-    body = _parse(payload, LinksIn)
-    if isinstance(body, JSONResponse):
-        return body
+@router.post("/api/admin/links", dependencies=[Depends(require_admin)],
+             responses={**AUTH_ERRORS, 422: {"model": ErrorOut, "description": "an invalid body"}})
+def new_links(body: LinksIn, request: Request) -> JSONResponse:
+    """``n`` new single-use links (with an optional note)."""
     study = _study(request)
     base = str(request.base_url).rstrip("/")
     with study.sessions() as session:
@@ -350,10 +405,12 @@ def new_links(request: Request, payload: Annotated[Any, Body()] = None) -> JSONR
     return JSONResponse({"ok": True, "urls": urls})
 
 
-@router.get("/api/admin/export.zip", dependencies=[Depends(require_admin)])
+@router.get("/api/admin/export.zip", dependencies=[Depends(require_admin)],
+            responses={**AUTH_ERRORS, 200: {"content": {"application/zip": {}}, "description": "the zip file"}},
+            response_class=FileResponse)
 def download_export(request: Request) -> Response:
     study = _study(request)
-    tmp = Path(tempfile.mkdtemp(prefix="ida-export-"))
+    tmp = FilePath(tempfile.mkdtemp(prefix="ida-export-"))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     path = tmp / f"ida-study-export-{stamp}.zip"
     url = study.engine.url

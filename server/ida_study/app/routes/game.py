@@ -12,17 +12,32 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import time
 
 from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
-from ida_study.app.game.hub import CLOSE_POLICY, CLOSE_UNKNOWN_TOKEN, MAX_BAD_MESSAGES, MAX_TOKEN_CHARS
-from ida_study.app.game.messages import BadMessage, InputMessage, parse_client_message, to_pilot_input
+from ida_study.app.game.hub import (
+    CLOSE_POLICY,
+    CLOSE_UNKNOWN_TOKEN,
+    MAX_BAD_MESSAGES,
+    MAX_MESSAGES_PER_S,
+    MAX_TOKEN_CHARS,
+)
+from ida_study.app.game.messages import (
+    BadMessage,
+    InputMessage,
+    RateWindow,
+    parse_client_message,
+    to_pilot_input,
+)
+from ida_study.app.http import AUTH_ERRORS, MAX_ROW_ID, ErrorOut, RowId
 from ida_study.app.models import Participant
 
 router = APIRouter()
+log = logging.getLogger("ida_study.game")
 
 
 def _require_admin(request: Request) -> None:
@@ -31,7 +46,7 @@ def _require_admin(request: Request) -> None:
     require_admin(request)
 
 
-@router.get("/api/admin/game", dependencies=[Depends(_require_admin)])
+@router.get("/api/admin/game", dependencies=[Depends(_require_admin)], responses=AUTH_ERRORS)
 def game_status(request: Request) -> dict:
     """Who is playing now (participant id, block, episode, step) and whether the ticks keep time."""
     hub = request.app.state.hub
@@ -55,12 +70,15 @@ def game_status(request: Request) -> dict:
         "rows_written": hub.writer.rows_written, "errors": hub.writer.errors}, "server_monotonic_s": now}
 
 
-@router.get("/api/admin/episodes/{episode_id}/replay", dependencies=[Depends(_require_admin)])
-def episode_replay(episode_id: int, request: Request) -> JSONResponse:
+@router.get("/api/admin/episodes/{episode_id}/replay", dependencies=[Depends(_require_admin)],
+            responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no episode with this id"}})
+def episode_replay(episode_id: RowId, request: Request) -> JSONResponse:
     """The episode re-simulated from its seed and stored actions; ``matches`` checks the stored steps."""
     from ida_study.app.db import session_factory
     from ida_study.app.game.replay import replay
 
+    if not 1 <= episode_id <= MAX_ROW_ID:
+        return JSONResponse({"error": f"no episode with id {episode_id}"}, status_code=404)
     with session_factory(request.app.state.engine)() as session:
         result = replay(session, episode_id)
     if result is None:
@@ -89,11 +107,18 @@ async def input_check_socket(websocket: WebSocket, participant_token: str) -> No
         await websocket.close(CLOSE_UNKNOWN_TOKEN, "unknown participant token")
         return
     bad = 0
+    rate = RateWindow(MAX_MESSAGES_PER_S)  # as the game socket: a flood must not slow the games
     with contextlib.suppress(WebSocketDisconnect):
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
+            if not rate.allow():
+                if rate.warn:
+                    log.warning("input check of a participant sends over %d messages/s; dropping the excess",
+                                MAX_MESSAGES_PER_S)
+                    await websocket.send_text(json.dumps(rate.error()))
+                continue
             try:
                 msg = parse_client_message(message.get("text"))  # None for a binary frame
             except BadMessage as exc:

@@ -1,0 +1,152 @@
+"""What every HTTP response of the server shares: security headers, the error bodies, and an
+access log that never shows a token given in a query string.
+
+`install(app)` (idempotent) adds them to a FastAPI app; `create_app` and `install_study` call it.
+
+- **Security headers** on every HTTP response (`SECURITY_HEADERS`): a Content-Security-Policy that
+  runs scripts only from this server's files (no inline script, no eval), framing denied,
+  ``nosniff``, and ``Referrer-Policy: no-referrer``, so a participant page that links or redirects
+  to a recruiting site does not hand it the participant's token in the Referer header. Behind
+  https (``X-Forwarded-Proto`` through uvicorn's proxy headers) also HSTS.
+- **Errors**: an invalid request body or parameter answers ``422 {"error": "invalid request
+  body: <field>: <what is wrong>"}`` (`ErrorOut`), the shape the participant API documents.
+- **Access log**: ``token=…`` query values are replaced by ``token=[hidden]`` in uvicorn's access
+  log lines.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from typing import Annotated, Any
+
+from fastapi import FastAPI, Path, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ConfigDict
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+CSP = "; ".join([
+    "default-src 'self'",
+    "script-src 'self'",  # no 'unsafe-inline', no 'unsafe-eval': scripts only from /static files
+    "style-src 'self' 'unsafe-inline'",  # style attributes cannot run code
+    "img-src 'self' data: blob:",
+    "connect-src 'self'",  # fetch and the game's websocket (same host)
+    "font-src 'self'",
+    "object-src 'none'",
+    "base-uri 'none'",
+    "form-action 'self'",
+    "frame-ancestors 'none'",
+])
+
+SECURITY_HEADERS: list[tuple[bytes, bytes]] = [
+    (b"content-security-policy", CSP.encode()),
+    (b"x-frame-options", b"DENY"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"cross-origin-opener-policy", b"same-origin"),
+    (b"permissions-policy", b"camera=(), microphone=(), geolocation=()"),
+]
+HSTS = (b"strict-transport-security", b"max-age=31536000")
+
+
+class SecurityHeaders:
+    """ASGI middleware: adds `SECURITY_HEADERS` to every HTTP response (a header the route set
+    itself is kept)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        extra = SECURITY_HEADERS + ([HSTS] if scope.get("scheme") == "https" else [])
+
+        async def send_with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                present = {k.lower() for k, _ in headers}
+                headers.extend((k, v) for k, v in extra if k not in present)
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)
+
+
+class ErrorOut(BaseModel):
+    """An error answer: ``error`` says what is wrong (some routes add fields, e.g. the state view)."""
+
+    model_config = ConfigDict(extra="allow")
+    error: str
+
+
+class DetailOut(BaseModel):
+    """An authentication error (401 / 403)."""
+
+    detail: str
+
+
+AUTH_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {"model": DetailOut, "description": "no credentials"},
+    403: {"model": DetailOut, "description": "wrong token, expired sign-in, or a cross-site request"},
+}
+
+# Row ids are 64-bit integers; a path id outside 1 .. 2^63 - 1 names no row (404, not an overflow).
+MAX_ROW_ID = 2**63 - 1
+RowId = Annotated[int, Path(description="row id (1 .. 2^63 - 1; anything else names no row: 404)")]
+
+
+def get_row(session, model: type, row_id: int):
+    """``session.get(model, row_id)``, or None for an id no 64-bit row can have."""
+    if not 1 <= row_id <= MAX_ROW_ID:
+        return None
+    return session.get(model, row_id)
+
+
+def describe(errors: list[dict]) -> str:
+    """Pydantic's errors as one line: ``field: message; field: message``."""
+    parts = []
+    for err in errors:
+        loc = [str(x) for x in err.get("loc", ())]
+        if loc and loc[0] == "body":
+            loc = loc[1:]
+        parts.append(f"{'.'.join(loc) or 'body'}: {err.get('msg', 'invalid')}")
+    return "; ".join(parts)
+
+
+async def _invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = list(exc.errors())
+    in_body = all((e.get("loc") or ("body",))[0] == "body" for e in errors)
+    what = "invalid request body: " if in_body else "invalid request: "
+    return JSONResponse({"error": what + describe(errors)}, status_code=422)
+
+
+class HideQueryTokens(logging.Filter):
+    """Replaces the value of ``token=`` (and ``*_token=``) query parameters in log records."""
+
+    PATTERN = re.compile(r"((?:^|[?&])[A-Za-z_]*token=)[^&\s\"]*", re.IGNORECASE)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.args and isinstance(record.args, tuple):
+            record.args = tuple(self.PATTERN.sub(r"\1[hidden]", a) if isinstance(a, str) else a
+                                for a in record.args)
+        elif isinstance(record.msg, str):
+            record.msg = self.PATTERN.sub(r"\1[hidden]", record.msg)
+        return True
+
+
+def hide_tokens_in_access_log() -> None:
+    logger = logging.getLogger("uvicorn.access")
+    if not any(isinstance(f, HideQueryTokens) for f in logger.filters):
+        logger.addFilter(HideQueryTokens())
+
+
+def install(app: FastAPI) -> None:
+    """Security headers, error bodies and the access-log filter on ``app`` (once)."""
+    if getattr(app.state, "http_installed", False):
+        return
+    app.state.http_installed = True
+    app.add_middleware(SecurityHeaders)
+    app.add_exception_handler(RequestValidationError, _invalid_request)
+    hide_tokens_in_access_log()
