@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 
 import yaml
@@ -94,11 +95,26 @@ def test_bots_command_runs_a_study_and_reports(tmp_path):
         s.commit()
     with LiveServer(app) as server:
         out = subprocess.run([sys.executable, "-m", "ida_study.cli", "bots", "--url", server.url + path, "--n", "2",
-                              "--pilot", "keyboard", "--weights", str(weights)],
+                              "--pilot", "keyboard", "--weights", str(weights), "--json"],
                              capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "2/2 bots completed" in out.stdout
-    assert out.stdout.count("code DEMO-DONE") == 2
+    reports = [json.loads(line) for line in out.stdout.splitlines()]  # stdout is pure JSON, one bot a line
+    assert sorted(r["bot"] for r in reports) == [0, 1]
+    assert all(r["completion_code"] == "DEMO-DONE" and r["error"] is None for r in reports)
+    for r in reports:
+        assert [b["kind"] for b in r["blocks"]] == ["practice", "test", "test", "test"]
+        assert all(b["input_latency_ms"]["n"] > 0 and len(b["outcomes"]) == 1 for b in r["blocks"])
+    # a progress line on stderr per finished block, and the bar over the bots
+    block_lines = [line for line in out.stderr.splitlines() if " block " in line and " done after " in line]
+    assert len(block_lines) == 8, out.stderr
+    assert any(line.startswith("bot 1: test block 3 done after") for line in block_lines)
+    assert "bots finished" in out.stderr
+
+
+def test_bots_wait_longer_than_a_server_restart_before_giving_up():
+    from ida_study.bots import RECONNECT_DELAYS_S
+
+    assert sum(RECONNECT_DELAYS_S) >= 60  # the restart itself is exercised in tests/test_live_server.py
 
 
 def test_pilot_pool_batches_bots_and_keeps_each_bots_chain():

@@ -300,3 +300,37 @@ def test_a_disconnected_sessions_env_is_dropped_even_when_nothing_else_runs(tmp_
         while (hub.sim.sim.sessions or hub._closes) and time.monotonic() < deadline:
             time.sleep(0.02)
         assert hub.sim.sim.sessions == {} and hub._closes == {}
+
+
+def test_the_input_check_socket_is_rate_limited_too(tmp_path, controller):
+    from ida_study.app.game.hub import MAX_MESSAGES_PER_S
+
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    app = create_app(settings, controller=controller, blocks=FixedBlocks(spec()), study=False)
+    with TestClient(app) as client, client.websocket_connect(f"/ws/input-check/{token}") as ws:
+        n = MAX_MESSAGES_PER_S + 150
+        for i in range(n):
+            ws.send_json(input_msg(i, 0.5, 0.0))
+        ws.send_json({"type": "ping", "t": 1.0})
+        replies = []
+        while not replies or replies[-1]["type"] != "pong":
+            replies.append(ws.receive_json())
+            if len(replies) > n + 5:
+                break
+    kinds = [r["type"] for r in replies]
+    errors = [r["error"] for r in replies if r["type"] == "error"]
+    # everything was sent within a second or so: the excess is dropped with one error
+    assert errors[:1] == ["rate_limited"] and set(errors) == {"rate_limited"}
+    assert kinds.count("input_echo") <= 2 * MAX_MESSAGES_PER_S and kinds.count("input_echo") < n
+
+
+def test_rate_window_counts_per_second_on_its_clock():
+    from ida_study.app.game.messages import RateWindow
+
+    now = [0.0]
+    rate = RateWindow(3, clock=lambda: now[0])
+    assert [rate.allow() for _ in range(5)] == [True, True, True, False, False]
+    assert rate.warn and not rate.warn  # one warning per window
+    now[0] = 1.0
+    assert rate.allow() and not rate.warn and rate.dropped == 2

@@ -17,6 +17,7 @@ import random
 import secrets
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
@@ -28,7 +29,10 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from ida_study.pilots import make_pilot
 
 MAX_JOURNEY_STEPS = 200  # no real protocol needs this many page changes: a bound, not a target
-RECONNECTS = 5
+# Waits before each reconnect of a dropped game: 60.5 s in all, longer than a server restart
+# (12-15 s measured), so a restarted server finds its bots again.
+RECONNECT_DELAYS_S = (0.5, 1.0, 2.0, 4.0, 8.0, 15.0, 15.0, 15.0)
+RECONNECTS = len(RECONNECT_DELAYS_S)
 
 
 class BotError(RuntimeError):
@@ -52,6 +56,15 @@ class BlockResult:
     # seconds from sending an input to receiving the first frame that applied it (last 10,000)
     input_latency: deque = field(default_factory=lambda: deque(maxlen=10_000))
 
+    def as_dict(self) -> dict:
+        """JSON-ready: the latencies as their count and percentiles (ms)."""
+        lat = np.fromiter(self.input_latency, float)
+        out = {k: v for k, v in self.__dict__.items() if k != "input_latency"}
+        out["input_latency_ms"] = ({"n": int(lat.size), "p50": round(float(np.percentile(lat, 50)) * 1e3, 2),
+                                    "p99": round(float(np.percentile(lat, 99)) * 1e3, 2)}
+                                   if lat.size else {"n": 0})
+        return out
+
 
 @dataclass
 class BotReport:
@@ -64,6 +77,10 @@ class BotReport:
     blocks: list[BlockResult] = field(default_factory=list)
     error: str | None = None
     seconds: float = 0.0
+    started: float = field(default_factory=time.monotonic, repr=False)  # monotonic clock at the start
+
+    def seconds_so_far(self) -> float:
+        return time.monotonic() - self.started
 
     @property
     def completed(self) -> bool:
@@ -194,14 +211,14 @@ async def play_block(
             if attempt == RECONNECTS:
                 raise BotError(f"game connection lost {RECONNECTS + 1} times; last: {exc!r}") from exc
             result.reconnects += 1
-            await asyncio.sleep(0.5 * (attempt + 1))
+            await asyncio.sleep(RECONNECT_DELAYS_S[attempt])
             continue
         # the server closed the socket without saying the block was done
         result.dropped.append("closed by the server before block_done")
         if result.reconnects >= RECONNECTS:
             raise BotError("the server closed the game without finishing the block")
+        await asyncio.sleep(RECONNECT_DELAYS_S[min(result.reconnects, RECONNECTS - 1)])
         result.reconnects += 1
-        await asyncio.sleep(0.5)
     raise BotError("the block did not finish")
 
 
@@ -254,9 +271,11 @@ async def _input_check(ws_url: str) -> list[str]:
 
 
 async def run_participant(
-    link_url: str, pilot: BotPilot, *, bot: int = 0, seed: int = 0, timeout: float = 30.0
+    link_url: str, pilot: BotPilot, *, bot: int = 0, seed: int = 0, timeout: float = 30.0,
+    on_block: Callable[[BotReport, BlockResult], None] | None = None,
 ) -> BotReport:
-    """Take part once through ``link_url`` (an open/single link, or a /p/{token} page URL)."""
+    """Take part once through ``link_url`` (an open/single link, or a /p/{token} page URL).
+    ``on_block(report, block)`` is called as each block finishes (progress lines)."""
     report = BotReport(bot=bot)
     rng = random.Random(seed)
     t0 = time.monotonic()
@@ -298,6 +317,8 @@ async def run_participant(
                     view = await post("/advance", {"from": state, "detail": {"device": "keyboard", "passed": passed}})
                 elif state in ("practice", "block"):
                     report.blocks.append(await play_block(f"{ws_base}/ws/game/{token}", pilot))
+                    if on_block is not None:
+                        on_block(report, report.blocks[-1])
                     resp = await http.get(api + "/state")  # block_done came after the journey moved on
                     view = resp.json()
                 elif state in ("questionnaire", "final_questionnaire"):
@@ -317,12 +338,18 @@ async def run_participant(
     return report
 
 
-async def run_bots(link_url: str, n: int, pilot_kind: str, expert, *, seed: int = 0, stagger_s: float = 0.05) -> list[BotReport]:
-    """``n`` concurrent participants through ``link_url``, each with its own ``pilot_kind`` surrogate."""
+async def run_bots(link_url: str, n: int, pilot_kind: str, expert, *, seed: int = 0, stagger_s: float = 0.05,
+                   on_block: Callable[[BotReport, BlockResult], None] | None = None,
+                   on_done: Callable[[BotReport], None] | None = None) -> list[BotReport]:
+    """``n`` concurrent participants through ``link_url``, each with its own ``pilot_kind`` surrogate.
+    ``on_block`` / ``on_done`` are called as each block / each bot finishes."""
     pool = PilotPool(pilot_kind, expert, n, seed=seed)
 
     async def one(i: int) -> BotReport:
         await asyncio.sleep(i * stagger_s)  # arrivals a little apart, as people's are
-        return await run_participant(link_url, pool.handle(i), bot=i, seed=seed + i)
+        report = await run_participant(link_url, pool.handle(i), bot=i, seed=seed + i, on_block=on_block)
+        if on_done is not None:
+            on_done(report)
+        return report
 
     return list(await asyncio.gather(*(one(i) for i in range(n))))

@@ -8,6 +8,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from tqdm import tqdm
+
 from ida_study.pilots import PILOTS
 
 
@@ -47,12 +49,30 @@ def run(args: argparse.Namespace) -> int:
     except FileNotFoundError as exc:
         print(f"ida-study bots: {exc}", file=sys.stderr)
         return 2
-    reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed))
+    # Progress on stderr (stdout stays the summary, or pure JSON with --json): a bar over the bots
+    # with an ETA, and a line per finished block.
+    bar = tqdm(total=args.n, desc="bots finished", unit="bot", file=sys.stderr, dynamic_ncols=True)
+
+    def block_done(report, block) -> None:
+        outs = Counter(block.outcomes)
+        tqdm.write(f"bot {report.bot}: {block.kind} block {block.index + 1} done after {report.seconds_so_far():.0f} s: "
+                   f"{len(block.outcomes)} episode(s) ({', '.join(f'{k} {v}' for k, v in sorted(outs.items()))})"
+                   + (f", {block.reconnects} reconnect(s)" if block.reconnects else ""), file=sys.stderr)
+
+    def bot_done(_report) -> None:
+        bar.update(1)
+
+    try:
+        reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed, on_block=block_done,
+                               on_done=bot_done))
+    finally:
+        bar.close()
     outcomes = Counter(o for r in reports for b in r.blocks for o in b.outcomes)
     for r in reports:
         if args.json:
             print(json.dumps({"bot": r.bot, "token": r.token, "completion_code": r.completion_code, "error": r.error,
-                              "seconds": round(r.seconds, 1), "blocks": [b.__dict__ for b in r.blocks]}))
+                              "seconds": round(r.seconds, 1), "states": r.states,
+                              "blocks": [b.as_dict() for b in r.blocks]}))
         elif r.error:
             print(f"bot {r.bot}: FAILED after {r.seconds:.0f} s in state {r.states[-1] if r.states else '-'}: {r.error}")
         else:
