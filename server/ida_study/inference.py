@@ -92,8 +92,8 @@ def _worker_main(conn: Connection, factory: Callable[..., Any], args: tuple, tor
     while True:
         try:
             request = conn.recv()
-        except (EOFError, OSError):  # the parent is gone
-            return
+        except (EOFError, OSError):  # the parent is gone: exit now, without the interpreter's slow
+            os._exit(0)  # shutdown (torch's finalisers can take a second), nothing is left to save
         if request is None:
             return
         method, call_args, call_kwargs = request

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import socket
 import sys
 from pathlib import Path
 
@@ -75,5 +76,27 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     what = f"controller from {settings.weights_dir}" if sim is not None else "pilot-only protocol"
     print(f"game: {what}, envs and inference in {where}; press Ctrl+C to stop (open episodes are stored as "
           "aborted)", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, **UVICORN_WS_OPTIONS)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                            **UVICORN_WS_OPTIONS)
+    uvicorn.Server(config).run(sockets=[listening_socket(settings.host, settings.port)])
     return 0
+
+
+# Unsent bytes the kernel keeps per connection before a send waits (Linux TCP_NOTSENT_LOWAT). Without
+# it a client that stops reading lets the kernel queue up to tcp_wmem's maximum (4 MB here: minutes of
+# frames, which then arrive minutes late); with it the game's outbox sees the client is behind
+# within a fraction of a second and drops (and counts) frames instead. Bytes in flight are not
+# counted, so downloads keep their speed.
+NOTSENT_LOWAT = 16 * 1024
+
+
+def listening_socket(host: str, port: int) -> socket.socket:
+    """The server's listening socket; accepted connections inherit its TCP_NOTSENT_LOWAT."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    if hasattr(socket, "TCP_NOTSENT_LOWAT"):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NOTSENT_LOWAT, NOTSENT_LOWAT)
+    sock.bind((host, port))
+    sock.set_inheritable(True)
+    return sock

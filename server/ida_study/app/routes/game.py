@@ -62,6 +62,7 @@ def game_status(request: Request) -> dict:
             "n_episodes": c.session.spec.n_episodes,
             "step": c.session.t,
             "steps_this_connection": c.session.steps_done,
+            "queued_frames": c.outbox.frames_queued,
             "dropped_frames": c.outbox.dropped_frames,
         }
         for pid, c in sorted(hub.clients.items())
