@@ -124,7 +124,16 @@ def test_cookie_authenticated_posts_must_come_from_this_site(tmp_path: Path) -> 
     assert client.post("/api/admin/links", json=body, headers={"Origin": "http://testserver"}).status_code == 200
     assert client.post("/api/admin/links", json=body,
                        headers={"Referer": "http://testserver/admin"}).status_code == 200
+    # under Referrer-Policy: no-referrer browsers send Origin: null; Sec-Fetch-Site says where from
+    assert client.post("/api/admin/links", json=body, headers={"Origin": "null"}).status_code == 403
+    assert client.post("/api/admin/links", json=body,
+                       headers={"Origin": "null", "Sec-Fetch-Site": "same-origin"}).status_code == 200
+    assert client.post("/api/admin/links", json=body,
+                       headers={"Origin": "null", "Sec-Fetch-Site": "cross-site"}).status_code == 403
+    assert client.post("/api/admin/links", json=body,
+                       headers={"Origin": "http://testserver", "Sec-Fetch-Site": "same-site"}).status_code == 403
     assert client.post("/admin/logout", headers={"Origin": "https://evil.example"}).status_code == 403
+    assert client.post("/admin/logout", headers={"Sec-Fetch-Site": "cross-site"}).status_code == 403
     assert client.get("/api/admin/overview").status_code == 200  # still signed in
     client.cookies.clear()
     # scripts with the bearer token send no Origin and need none

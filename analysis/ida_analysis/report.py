@@ -461,7 +461,9 @@ def _markdown(result: AnalysisResult, figs: list[tuple[str, str]]) -> str:
 
 
 def _html(md: str, out: Path) -> str:
-    body = markdown.markdown(md, extensions=["tables"])
+    # The Markdown is ours, but values in it come from data (ids, reasons, labels): HTML in them is
+    # escaped first, so it shows as text and never runs (Markdown passes raw HTML through).
+    body = markdown.markdown(html.escape(md, quote=False), extensions=["tables"])
 
     def embed(m: re.Match) -> str:
         # Images inline as base64 so the HTML file is complete on its own.

@@ -80,18 +80,25 @@ def _session_valid(request: Request, session_id: str) -> bool:
                 and as_utc(row.expires_at) > datetime.now(UTC))
 
 
-def same_origin(request: Request) -> bool:
-    """Whether a request that changes something comes from a page of this server: its ``Origin``
-    (else ``Referer``) header names this server's own scheme and host. A request with neither
-    (a script, not a browser) passes; the cookie-authenticated routes require one (`_check`)."""
+def same_origin(request: Request) -> bool | None:
+    """Whether a request that changes something comes from a page of this server: True when the
+    browser says so (``Sec-Fetch-Site: same-origin``, or an ``Origin`` / ``Referer`` naming this
+    server's scheme and host), False when it names another site, None when it says nothing (a
+    script, not a browser). Under ``Referrer-Policy: no-referrer`` browsers send ``Origin: null``
+    with same-site form posts and fetches, so ``Sec-Fetch-Site`` is what they tell us then."""
+    own = f"{request.url.scheme}://{request.url.netloc}".lower()
+    site = request.headers.get("sec-fetch-site")
     origin = request.headers.get("origin")
+    if origin == "null":
+        origin = None
     if origin is None and (referer := request.headers.get("referer")):
         parts = urlsplit(referer)
         origin = f"{parts.scheme}://{parts.netloc}"
-    if origin is None:
+    if (site is not None and site != "same-origin") or (origin is not None and origin.lower() != own):
+        return False
+    if site == "same-origin" or origin is not None:
         return True
-    own = f"{request.url.scheme}://{request.url.netloc}"
-    return origin.lower() == own.lower()
+    return None
 
 
 def _check(request: Request) -> int:
@@ -103,16 +110,14 @@ def _check(request: Request) -> int:
         given = auth[7:].strip()
         expected = _study(request).admin_token
         ok = hmac.compare_digest(given.encode(), expected.encode())
-        return 200 if ok and (request.method in ("GET", "HEAD") or same_origin(request)) else 403
+        return 200 if ok and (request.method in ("GET", "HEAD") or same_origin(request) is not False) else 403
     session_id = request.cookies.get(COOKIE)
     if not session_id:
         return 401
     if not _session_valid(request, session_id):
         return 403
-    if request.method not in ("GET", "HEAD"):
-        has_origin = "origin" in request.headers or "referer" in request.headers
-        if not (has_origin and same_origin(request)):
-            return 403
+    if request.method not in ("GET", "HEAD") and same_origin(request) is not True:
+        return 403  # a cookie rides along with any site's request: the browser must say it is ours
     return 200
 
 
@@ -162,7 +167,7 @@ def login_get(request: Request) -> Response:
 async def login_post(request: Request) -> Response:
     """Form field ``token`` → a new server-side session (random id in an HttpOnly, SameSite=Strict
     cookie, Secure behind https) → 303 to /admin."""
-    if not same_origin(request):
+    if same_origin(request) is False:
         return _login_page(403, "Sign-in refused: the form was sent from another site.")
     form = parse_qs((await request.body()).decode("utf-8", "replace"))
     token = (form.get("token") or [""])[0].strip()
@@ -185,7 +190,7 @@ async def login_post(request: Request) -> Response:
 @router.post("/admin/logout", include_in_schema=False)
 def logout(request: Request) -> Response:
     """End the dashboard session (revoked on the server: the cookie no longer works anywhere)."""
-    if not same_origin(request):
+    if same_origin(request) is False:
         return _login_page(403, "Sign-out refused: the form was sent from another site.")
     session_id = request.cookies.get(COOKIE)
     if session_id and len(session_id) <= 200:

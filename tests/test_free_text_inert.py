@@ -1,0 +1,96 @@
+"""Free text stays text: HTML or script typed into a free-text answer, a recruiting-site id or an
+exclusion reason shows as literal text on the dashboard (real Chromium, under the server's CSP)
+and in the analysis report's HTML, and runs nowhere."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from urllib.parse import quote
+
+import pytest
+from game_support import LiveServer
+from study_support import ADMIN, AUTH, client_for, enrol, make_app, walk
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"]
+ID_PAYLOAD = '<img src=x onerror="window.__pwned=1">'
+TEXT_PAYLOAD = "<script>window.__pwned=2</script><b>bold</b>"
+REASON_PAYLOAD = '<iframe src="javascript:window.__pwned=3"></iframe>'
+
+
+def _participant_with_payloads(client, study) -> int:
+    token = enrol(client, study, quote(ID_PAYLOAD))
+    view = walk(client, study, token, until="final_questionnaire")
+    q = view["questionnaire"]
+    answers = []
+    for item in q["items"]:
+        if item["kind"] == "text":
+            answers.append({"item_id": item["id"], "text": TEXT_PAYLOAD})
+        elif item["kind"] == "ranking":
+            answers.append({"item_id": item["id"], "ranking": item["options"]})
+        else:
+            answers.append({"item_id": item["id"], "value": item["scale_min"]})
+    r = client.post(f"/api/p/{token}/answers", json={"questionnaire": q["which"], "block_index": q["block_index"],
+                                                      "answers": answers})
+    assert r.status_code == 200, r.text
+    pid = next(p["id"] for p in client.get("/api/admin/overview", headers=AUTH).json()["participants"])
+    return pid
+
+
+@pytest.mark.browser
+def test_the_dashboard_shows_html_in_ids_answers_and_reasons_as_text(tmp_path: Path) -> None:
+    if shutil.which(CHROMIUM) is None:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI is set but {CHROMIUM} is missing")
+        pytest.skip(f"{CHROMIUM} not installed")
+    from playwright.sync_api import expect, sync_playwright
+
+    app, study = make_app(tmp_path)
+    client = client_for(app)
+    pid = _participant_with_payloads(client, study)
+    second = enrol(client, study, "OTHER")
+    assert second
+    other = max(p["id"] for p in client.get("/api/admin/overview", headers=AUTH).json()["participants"])
+    assert client.post(f"/api/admin/participants/{other}/exclude", json={"reason": REASON_PAYLOAD},
+                       headers=AUTH).status_code == 200
+    with LiveServer(app) as server, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(server.url + "/admin")
+            page.fill("#token", ADMIN)
+            page.click("button[type=submit]")
+            row = page.locator(f"#participants tbody tr[data-participant='{pid}']")
+            expect(row).to_contain_text(ID_PAYLOAD)  # the id, as the characters typed
+            assert page.locator("#participants img, #participants iframe").count() == 0
+            row.locator("a").first.click()
+            expect(page.locator("#detail")).to_contain_text(TEXT_PAYLOAD)
+            page.locator(f"#participants tbody tr[data-participant='{other}'] a").first.click()
+            expect(page.locator("#detail")).to_contain_text(REASON_PAYLOAD)
+            assert page.locator("#detail b, #detail script, #detail iframe").count() == 0
+            assert page.evaluate("window.__pwned") is None
+            assert not errors, errors
+        finally:
+            browser.close()
+
+
+def test_the_report_html_shows_html_in_names_as_text(tmp_path: Path) -> None:
+    rows = ["participant,condition,measure,value"]
+    for i in range(6):  # a condition named with markup (a tidy CSV's names are free text)
+        for cond, v in (("A", 3 + i % 3), (TEXT_PAYLOAD, 4 + i % 2)):
+            rows.append(f"p{i},{cond},ease,{v}")
+    csv = tmp_path / "values.csv"
+    csv.write_text("\n".join(rows) + "\n")
+    out = tmp_path / "report"
+    done = subprocess.run([sys.executable, "-m", "ida_study.cli", "analyze", "--csv", str(csv), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    page = (out / "report.html").read_text()
+    assert "&lt;script&gt;window.__pwned=2&lt;/script&gt;&lt;b&gt;bold&lt;/b&gt;" in page
+    assert "<script" not in page and "<b>bold" not in page
