@@ -13,7 +13,8 @@ from urllib.parse import quote
 
 import pytest
 from game_support import LiveServer
-from study_support import ADMIN, AUTH, client_for, enrol, make_app, walk
+from ida_study.study import journey
+from study_support import ADMIN, AUTH, answers_for, client_for, enrol, make_app, step
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"]
@@ -23,22 +24,26 @@ REASON_PAYLOAD = '<iframe src="javascript:window.__pwned=3"></iframe>'
 
 
 def _participant_with_payloads(client, study) -> int:
+    """A participant with the payloads in their recruiting-site id and in every free-text answer."""
     token = enrol(client, study, quote(ID_PAYLOAD))
-    view = walk(client, study, token, until="final_questionnaire")
-    q = view["questionnaire"]
-    answers = []
-    for item in q["items"]:
-        if item["kind"] == "text":
-            answers.append({"item_id": item["id"], "text": TEXT_PAYLOAD})
-        elif item["kind"] == "ranking":
-            answers.append({"item_id": item["id"], "ranking": item["options"]})
+    view = client.get(f"/api/p/{token}/state").json()
+    texts = 0
+    while view["state"] not in journey.TERMINAL:
+        q = view.get("questionnaire")
+        text_items = [i["id"] for i in (q or {}).get("items", []) if i["kind"] == "text"]
+        if text_items:
+            texts += len(text_items)
+            r = client.post(f"/api/p/{token}/answers",
+                            json=answers_for(view, **{i: {"text": TEXT_PAYLOAD} for i in text_items}))
         else:
-            answers.append({"item_id": item["id"], "value": item["scale_min"]})
-    r = client.post(f"/api/p/{token}/answers", json={"questionnaire": q["which"], "block_index": q["block_index"],
-                                                      "answers": answers})
-    assert r.status_code == 200, r.text
-    pid = next(p["id"] for p in client.get("/api/admin/overview", headers=AUTH).json()["participants"])
-    return pid
+            r = step(client, study, token, view)
+        if r is None:
+            view = client.get(f"/api/p/{token}/state").json()
+            continue
+        assert r.status_code == 200, r.text
+        view = r.json()["view"]
+    assert texts >= 1 and view["state"] == "completed"
+    return next(p["id"] for p in client.get("/api/admin/overview", headers=AUTH).json()["participants"])
 
 
 @pytest.mark.browser

@@ -9,7 +9,8 @@ access log that never shows a token given in a query string.
   to a recruiting site does not hand it the participant's token in the Referer header. Behind
   https (``X-Forwarded-Proto`` through uvicorn's proxy headers) also HSTS.
 - **Errors**: an invalid request body or parameter answers ``422 {"error": "invalid request
-  body: <field>: <what is wrong>"}`` (`ErrorOut`), the shape the participant API documents.
+  body: <field>: <what is wrong>"}``, the shape of `ida_study.app.routes.errors.ErrorOut` (the
+  participant routes answer their own, with the error's ``kind``).
 - **Access log**: ``token=…`` query values are replaced by ``token=[hidden]`` in uvicorn's access
   log lines.
 """
@@ -23,7 +24,7 @@ from typing import Annotated, Any
 from fastapi import FastAPI, Path, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 CSP = "; ".join([
@@ -72,13 +73,6 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, send_with_headers)
-
-
-class ErrorOut(BaseModel):
-    """An error answer: ``error`` says what is wrong (some routes add fields, e.g. the state view)."""
-
-    model_config = ConfigDict(extra="allow")
-    error: str
 
 
 class DetailOut(BaseModel):

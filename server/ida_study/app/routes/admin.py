@@ -40,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import delete, func, select, update
 from starlette.background import BackgroundTask
 
-from ida_study.app.http import AUTH_ERRORS, ErrorOut, RowId, get_row
+from ida_study.app.http import AUTH_ERRORS, RowId, get_row
 from ida_study.app.models import (
     AdminSession,
     Answer,
@@ -51,12 +51,12 @@ from ida_study.app.models import (
     ProtocolVersion,
     Transition,
 )
+from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import export_zip
 from ida_study.study import journey
 from ida_study.study.assignment import Presence, as_utc, order_fill
 from ida_study.study.counterbalance import order_table
 from ida_study.study.links import create_single_links, link_path, open_link_for
-from ida_study.study.protocol import protocol_from_snapshot
 from ida_study.study.setup import StudyContext
 
 router = APIRouter()
@@ -230,11 +230,11 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
     stale_cutoff = now - timedelta(seconds=study.settings.stale_after_s)
     out = []
     for p in participants:
-        protocol = protocol_from_snapshot(p.protocol_version.snapshot)
         row: dict[str, Any] = {
             "id": p.id,
             "external_id": p.external_id,
             "state": p.state,
+            "page": journey.page_label(p),  # e.g. "4/12 questionnaire block[1]"
             "status": p.status,
             "order_index": p.order_index,
             "block_index": p.block_index,
@@ -250,17 +250,11 @@ def _participant_rows(session, study: StudyContext, now: datetime) -> list[dict[
             "outcomes": dict(outcomes.get(p.id, {})),
             "block": None,
         }
-        if p.state in (journey.PRACTICE, journey.BLOCK):
-            kind = "practice" if p.state == journey.PRACTICE else "test"
-            index = 0 if kind == "practice" else p.block_index
-            if kind == "practice":
-                cond_id, label, n_eps = "practice", protocol.practice.label, protocol.practice.episodes
-            else:
-                cond_id = p.condition_order[index]
-                label, n_eps = protocol.condition(cond_id).label, protocol.episodes_per_block
+        spec = journey.current_block(session, p)
+        if spec is not None:
             row["block"] = {
-                "kind": kind, "index": index, "condition_id": cond_id, "label": label,
-                "episodes_done": per_block[(p.id, kind, index)], "n_episodes": n_eps,
+                "kind": spec.kind, "index": spec.block_index, "condition_id": spec.condition_id, "label": spec.label,
+                "episodes_done": per_block[(p.id, spec.kind, spec.block_index)], "n_episodes": spec.n_episodes,
             }
         out.append(row)
     return out
@@ -310,7 +304,8 @@ def overview(request: Request) -> JSONResponse:
             "version_id": current.id, "content_hash": current.content_hash,
             "conditions": [c.model_dump(mode="json") for c in protocol.conditions],
             "counterbalancing": protocol.counterbalancing, "n_blocks": protocol.n_blocks,
-            "episodes_per_block": protocol.episodes_per_block, "practice_episodes": protocol.practice.episodes,
+            "episodes_per_block": protocol.episodes_per_block, "practice_episodes": sum(page.max_episodes for page in protocol.pages if page.kind == "practice"),
+            "flow": [{"kind": page.kind, "id": page.id} for page in protocol.pages],
         },
         "versions": versions,
         "links": {"open": base + link_path(open_link, protocol), "open_token": open_link.token, "single": singles},
@@ -392,7 +387,7 @@ def exclude(participant_id: RowId, body: ExcludeIn, request: Request) -> JSONRes
         try:
             journey.exclude(session, p, body.reason)
         except journey.JourneyError as exc:
-            return JSONResponse({"error": exc.message}, status_code=exc.status)
+            return JSONResponse({"error": exc.message, "kind": exc.kind}, status_code=http_status(exc.kind))
         session.commit()
         return JSONResponse({"ok": True, "id": p.id, "status": p.status, "excluded_reason": p.excluded_reason})
 

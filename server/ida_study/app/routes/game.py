@@ -33,8 +33,9 @@ from ida_study.app.game.messages import (
     parse_client_message,
     to_pilot_input,
 )
-from ida_study.app.http import AUTH_ERRORS, MAX_ROW_ID, ErrorOut, RowId
+from ida_study.app.http import AUTH_ERRORS, MAX_ROW_ID, RowId
 from ida_study.app.models import Participant
+from ida_study.app.routes.errors import ErrorOut
 
 router = APIRouter()
 log = logging.getLogger("ida_study.game")
