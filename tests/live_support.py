@@ -121,19 +121,31 @@ class ServeProcess:
         return r.json()["links"]["open"]
 
     def enrol_to_practice(self, http: httpx.Client, external_id: str) -> str:
-        """A participant through the open link, consent, instructions and input check: now in practice."""
+        """A participant through the open link and every page before the practice (consent, text
+        pages, questionnaires with valid answers, the input check): now in practice."""
+        from study_support import INPUT_DETAIL, answers_for
+
         link = self.open_link().replace("{{%PROLIFIC_PID%}}", external_id)
         r = http.get(link)
         assert r.status_code == 303, r.text
         token = r.headers["location"].rsplit("/", 1)[1]
         api = f"{self.url}/api/p/{token}"
-        for path, body in (("/consent", {"agree": True}), ("/advance", {"from": "instructions"}),
-                           ("/advance", {"from": "input_check",
-                                         "detail": {"device": "keyboard", "passed": ["left", "right", "main"]}})):
-            r = http.post(api + path, json=body)
+        view = http.get(api + "/state").json()
+        for _ in range(50):
+            state, page = view["state"], view.get("page", {}).get("index")
+            if state == "practice":
+                return token
+            if state == "consent":
+                r = http.post(api + "/consent", json={"agree": True})
+            elif state == "text":
+                r = http.post(api + "/advance", json={"page": page})
+            elif state == "input_check":
+                r = http.post(api + "/advance", json={"page": page, "detail": INPUT_DETAIL})
+            else:
+                r = http.post(api + "/answers", json=answers_for(view))
             assert r.status_code == 200, r.text
-        assert r.json()["view"]["state"] == "practice"
-        return token
+            view = r.json()["view"]
+        raise AssertionError(f"no practice page reached; last state {view['state']!r}")
 
 
 def alive(pid: int) -> bool:

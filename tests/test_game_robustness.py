@@ -303,6 +303,8 @@ def test_a_disconnected_sessions_env_is_dropped_even_when_nothing_else_runs(tmp_
 
 
 def test_the_input_check_socket_is_rate_limited_too(tmp_path, controller):
+    import time
+
     from ida_study.app.game.hub import MAX_MESSAGES_PER_S
 
     settings = settings_for(tmp_path)
@@ -312,12 +314,11 @@ def test_the_input_check_socket_is_rate_limited_too(tmp_path, controller):
         n = MAX_MESSAGES_PER_S + 150
         for i in range(n):
             ws.send_json(input_msg(i, 0.5, 0.0))
+        time.sleep(1.1)  # a new one-second window: this ping is answered
         ws.send_json({"type": "ping", "t": 1.0})
         replies = []
         while not replies or replies[-1]["type"] != "pong":
             replies.append(ws.receive_json())
-            if len(replies) > n + 5:
-                break
     kinds = [r["type"] for r in replies]
     errors = [r["error"] for r in replies if r["type"] == "error"]
     # everything was sent within a second or so: the excess is dropped with one error

@@ -16,6 +16,7 @@ import pytest
 from ida_study.app.game.hub import OUTBOX_FRAME_LIMIT
 from ida_study.app.game.recovery import UNCLEAN_STOP
 from ida_study.app.models import Connection, Episode, Participant, Step
+from ida_study.study.assignment import as_utc
 from live_support import AUTH, ServeProcess, alive, pilot_protocol
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
@@ -25,10 +26,6 @@ from websockets.exceptions import ConnectionClosed
 pytestmark = pytest.mark.slow
 STEPS_PER_S = 50
 STALE_S = 4.0
-
-
-def _as_utc(ts: datetime) -> datetime:
-    return ts if ts.tzinfo else ts.replace(tzinfo=UTC)
 
 
 def _hover(obs: list[float]) -> tuple[float, float]:
@@ -162,8 +159,8 @@ def test_sigkill_mid_episode_and_restart_loses_under_a_second_and_leaves_nothing
 def _check_recovered(engine, t_kill: float) -> dict:
     kill = datetime.fromtimestamp(t_kill, UTC)
     with Session(engine) as s:
-        before = [c for c in s.scalars(select(Connection)) if _as_utc(c.opened_at) < kill]
-        episodes = [e for e in s.scalars(select(Episode)) if _as_utc(e.started_at) < kill]
+        before = [c for c in s.scalars(select(Connection)) if as_utc(c.opened_at) < kill]
+        episodes = [e for e in s.scalars(select(Episode)) if as_utc(e.started_at) < kill]
         b = s.scalars(select(Participant).where(Participant.external_id == "B")).one()
         aborted = {}
         for e in episodes:

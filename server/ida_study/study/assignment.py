@@ -42,8 +42,6 @@ def as_utc(ts: datetime) -> datetime:
     return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)
 
 
-_as_utc = as_utc  # the old private name
-
 
 @dataclass(frozen=True)
 class Presence:
