@@ -26,12 +26,15 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def pilot_protocol(tmp_path: Path, **changes) -> Path:
-    """demo.yaml with pilot-mode conditions (no copilot inference: the tests are about the server)."""
+def pilot_protocol(tmp_path: Path, practice_episodes: int | None = None, **changes) -> Path:
+    """demo.yaml with pilot-mode conditions (no copilot inference: the tests are about the server),
+    ``practice_episodes`` in its flow's practice page and top-level ``changes``."""
     doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
     for cond in doc["conditions"]:
         cond["mode"] = "pilot"
         cond.pop("gamma", None)
+    if practice_episodes is not None:
+        next(p for p in doc["flow"] if p["kind"] == "practice")["episodes"] = practice_episodes
     doc.update(changes)
     path = tmp_path / "live.yaml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -74,7 +74,7 @@ def test_sigkill_mid_episode_and_restart_loses_under_a_second_and_leaves_nothing
     from ida_study.expert import load_expert
 
     protocol = pilot_protocol(tmp_path, steps_per_second=STEPS_PER_S, step_limit=1500, countdown_s=0.0,
-                              practice={"episodes": 2})
+                              practice_episodes=2)
     server = ServeProcess(tmp_path, protocol, env={"IDA_STUDY_STALE_AFTER_S": str(STALE_S)}).start()
     engine = create_engine(server.db)
     try:
@@ -187,7 +187,7 @@ def test_a_client_that_stops_reading_costs_bounded_memory_and_its_dropped_frames
     # the slow client does not steer (it reads nothing): its lander climbs out of the world in a few
     # seconds, so it gets many episodes; the good one hovers to the step limit
     protocol = pilot_protocol(tmp_path, steps_per_second=STEPS_PER_S, step_limit=3000, countdown_s=0.0,
-                              practice={"episodes": 40})
+                              practice_episodes=40)
     server = ServeProcess(tmp_path, protocol).start()
     try:
         with httpx.Client(timeout=30) as http:
