@@ -183,7 +183,7 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
     was saved but whose end was not. The next connect repairs both from the database alone."""
     from datetime import UTC, datetime
 
-    from ida_study.app.models import Block
+    from ida_study.app.models import STEP_FIELDS, Block
 
     settings = settings_for(tmp_path)
     (pid_a, token_a), (pid_b, token_b) = add_participants(settings.db, 2)
@@ -195,8 +195,14 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
         blocks = {b.participant_id: b.id for b in s.scalars(select(Block))}
         common = dict(index_in_block=0, condition_id="cond_pilot", mode="pilot", seed=7, pad_x=0.0,
                       started_at=datetime.now(UTC))
-        s.add(Episode(participant_id=pid_a, block_id=blocks[pid_a], **common))  # open: the crash
+        crashed = Episode(participant_id=pid_a, block_id=blocks[pid_a], **common)  # open: the crash
+        s.add(crashed)
         s.add(Episode(participant_id=pid_b, block_id=blocks[pid_b], outcome="landed", steps=0, **common))
+        s.flush()
+        for t in range(12):  # the steps it stored before the crash
+            s.add(Step(episode_id=crashed.id, **{**dict.fromkeys(STEP_FIELDS, 0.0), "t": t, "intervened": False,
+                                                 "input_seq": t, "server_ts": 1.7e9 + t / 50}))
+        crashed_id = crashed.id
     fixed = FixedBlocks(spec("pilot", n_episodes=1, steps_per_second=200))
     app = create_app(settings, controller=controller, blocks=fixed, study=False, outcome_s=0.0)
     with TestClient(app) as client:
@@ -213,6 +219,7 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
         outcomes = [e.outcome for e in s.scalars(select(Episode).where(Episode.participant_id == pid_a)
                                                   .order_by(Episode.id))]
         assert outcomes[0] == "aborted" and outcomes[1] != "aborted" and len(outcomes) == 2
+        assert s.get(Episode, crashed_id).steps == 12  # its real step count, from its rows
         assert all(b.ended_at is not None for b in s.scalars(select(Block)))
 
 
@@ -297,3 +304,38 @@ def test_a_disconnected_sessions_env_is_dropped_even_when_nothing_else_runs(tmp_
         while (hub.sim.sim.sessions or hub._closes) and time.monotonic() < deadline:
             time.sleep(0.02)
         assert hub.sim.sim.sessions == {} and hub._closes == {}
+
+
+def test_the_input_check_socket_is_rate_limited_too(tmp_path, controller):
+    import time
+
+    from ida_study.app.game.hub import MAX_MESSAGES_PER_S
+
+    settings = settings_for(tmp_path)
+    (_pid, token), = add_participants(settings.db, 1)
+    app = create_app(settings, controller=controller, blocks=FixedBlocks(spec()), study=False)
+    with TestClient(app) as client, client.websocket_connect(f"/ws/input-check/{token}") as ws:
+        n = MAX_MESSAGES_PER_S + 150
+        for i in range(n):
+            ws.send_json(input_msg(i, 0.5, 0.0))
+        time.sleep(1.1)  # a new one-second window: this ping is answered
+        ws.send_json({"type": "ping", "t": 1.0})
+        replies = []
+        while not replies or replies[-1]["type"] != "pong":
+            replies.append(ws.receive_json())
+    kinds = [r["type"] for r in replies]
+    errors = [r["error"] for r in replies if r["type"] == "error"]
+    # everything was sent within a second or so: the excess is dropped with one error
+    assert errors[:1] == ["rate_limited"] and set(errors) == {"rate_limited"}
+    assert kinds.count("input_echo") <= 2 * MAX_MESSAGES_PER_S and kinds.count("input_echo") < n
+
+
+def test_rate_window_counts_per_second_on_its_clock():
+    from ida_study.app.game.messages import RateWindow
+
+    now = [0.0]
+    rate = RateWindow(3, clock=lambda: now[0])
+    assert [rate.allow() for _ in range(5)] == [True, True, True, False, False]
+    assert rate.warn and not rate.warn  # one warning per window
+    now[0] = 1.0
+    assert rate.allow() and not rate.warn and rate.dropped == 2

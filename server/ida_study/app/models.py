@@ -5,7 +5,7 @@ participants; a Participant (token, assigned order, seed, journey state); their 
 between journey states; Connections (websocket sessions, for disconnect logs); Blocks and their
 Episodes; every Step of every episode; Answers to questionnaire items; PageVisits (time on each
 page of the study flow); QualityEvents (hidden tab, unfocused window, round-trip times: the
-data-quality signals); DataDeletions (the audit of deleted participant data, without personal data).
+data-quality signals); DataDeletions (the audit of deleted participant data, without personal data); AdminSessions of the researchers signed in to the dashboard.
 """
 
 from __future__ import annotations
@@ -288,3 +288,19 @@ class DataDeletion(Base):
     reason: Mapped[str | None] = mapped_column(Text)
     rows: Mapped[dict] = mapped_column(JSON)  # table name -> rows deleted
     at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AdminSession(Base):
+    """A dashboard sign-in: the browser's cookie holds a random id, the table only its sha256.
+
+    The admin token itself is never stored in a cookie. A session ends at ``expires_at`` or when
+    signed out (``revoked_at``).
+    """
+
+    __tablename__ = "admin_sessions"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    id_hash: Mapped[str] = mapped_column(String(64), unique=True)  # sha256 hex of the cookie's id
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    user_agent: Mapped[str | None] = mapped_column(Text)
