@@ -124,9 +124,9 @@ class ServeProcess:
         return r.json()["links"]["open"]
 
     def enrol_to_practice(self, http: httpx.Client, external_id: str) -> str:
-        """A participant through the open link and every page before the practice (consent, text
+        """A participant through the open link and every page before the practice (the device gate, consent, text
         pages, questionnaires with valid answers, the input check): now in practice."""
-        from study_support import INPUT_DETAIL, answers_for
+        from study_support import DESKTOP, INPUT_DETAIL, answers_for
 
         link = self.open_link().replace("{{%PROLIFIC_PID%}}", external_id)
         r = http.get(link)
@@ -138,7 +138,9 @@ class ServeProcess:
             state, page = view["state"], view.get("page", {}).get("index")
             if state == "practice":
                 return token
-            if state == "consent":
+            if view.get("device_gate"):
+                r = http.post(api + "/device", json=DESKTOP)  # the device gate, as a desktop browser
+            elif state == "consent":
                 r = http.post(api + "/consent", json={"agree": True})
             elif state == "text":
                 r = http.post(api + "/advance", json={"page": page})

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium, sign_in, wait_until
 from fastapi.testclient import TestClient
 from game_support import (
     FixedBlocks,
@@ -27,7 +28,7 @@ from ida_study.study.protocol import Display
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from study_support import DEMO, client_for, enrol, walk
-from test_browser_game import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, _require_chromium
+from test_browser_game import ARTIFACTS
 
 pytestmark = pytest.mark.browser
 
@@ -46,7 +47,7 @@ HUD = """() => [...document.querySelectorAll('.ida-hud-left, .ida-hud-right')].m
 
 @pytest.fixture()
 def playwright_chromium():
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -141,14 +142,14 @@ def test_replay_page_plays_scrubs_marks_the_assistant_and_is_linked_from_the_das
         page = playwright_chromium.new_page(viewport={"width": 1200, "height": 900})
         errors: list[str] = []
         page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(f"{server.url}/admin/login?token=test-admin")  # the dashboard's login sets the cookie
+        sign_in(page, server.url, "test-admin")
         page.goto(f"{server.url}/admin")
         page.locator(f"#participants a:text('#{participant_id}')").click()
         link = page.locator("#detail a.replay-link")
         link.wait_for(timeout=10_000)
         assert link.get_attribute("href") == f"/static/replay.html?episode={ep.id}"
         page.goto(server.url + link.get_attribute("href"))
-        page.wait_for_function("window.replayReady === true", timeout=10_000)
+        wait_until(page, "window.replayReady === true")
         info = page.locator("#info").inner_text()
         assert info.startswith("stored steps reproduce the flight."), info
         assert f"executed at {len(intervened)} of {steps} steps" in info
@@ -215,19 +216,24 @@ def test_frame_pacing_on_loopback_does_not_regress():
     """The benchmark's loopback measurement, shortened (one IDA episode per display mode, the server as
     a subprocess as in the benchmark): the protocol's default display repeats or skips far fewer
     display frames than drawing the newest frame, and never draws the lander moving backwards."""
-    _require_chromium()
+    require_chromium()
     bench = _bench()
     assert Display().interpolate, "the default display interpolates (docs/results/display.md)"
-    rows, _version = bench.measure(["loopback"], ["newest", "default"], episodes=1, step_limit=300, workers=1,
-                                   seed=1)
-    runs = {r["mode"]: r for r in rows}
-    share = {name: r["repeat_share"] + r["skip_share"] for name, r in runs.items()}
-    for r in rows:
-        assert r["display_frames"] > 100 and r["backwards"] == 0, r
+    # A measurement on a shared machine: a busy spell can spoil one run, a regression spoils every
+    # run, so a second run decides before the test fails.
+    for attempt in range(2):
+        rows, _version = bench.measure(["loopback"], ["newest", "default"], episodes=1, step_limit=300, workers=1,
+                                       seed=1 + attempt)
+        runs = {r["mode"]: r for r in rows}
+        share = {name: r["repeat_share"] + r["skip_share"] for name, r in runs.items()}
+        for r in rows:
+            assert r["display_frames"] > 100 and r["backwards"] == 0, r
+        if share["newest"] > 0.1 and share["default"] <= max(ALWAYS_OK, MAX_SHARE_OF_NEWEST * share["newest"]):
+            return
     assert share["newest"] > 0.1, f"drawing the newest frame at 50 steps/s should stutter: {runs['newest']}"
-    assert share["default"] <= max(ALWAYS_OK, MAX_SHARE_OF_NEWEST * share["newest"]), (
+    raise AssertionError(
         f"the default display repeated or skipped {100 * share['default']:.1f} % of display frames on loopback, "
-        f"drawing the newest frame {100 * share['newest']:.1f} %: {runs}")
+        f"drawing the newest frame {100 * share['newest']:.1f} % (twice in a row): {runs}")
 
 
 def test_a_stalled_connection_is_told_and_the_lost_time_is_stored(tmp_path, playwright_chromium):

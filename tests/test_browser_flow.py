@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer, test_controller
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
@@ -17,7 +18,7 @@ from ida_study.export import export_tables
 from ida_study.study.links import link_path, open_link_for
 from sqlalchemy import create_engine
 from study_support import SHOWCASE
-from test_browser_journey import CHROMIUM, CHROMIUM_ARGS, _hold, _require_chromium
+from test_browser_journey import _hold
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "flow"
 
@@ -38,7 +39,7 @@ def _shot(page, name: str) -> None:
 
 
 def test_every_page_kind_survives_a_reload_and_exports_typed_answers(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     settings = Settings(db=f"sqlite:///{tmp_path / 'flow.db'}", protocol=_protocol(tmp_path), admin_token="flow-admin")

@@ -3,36 +3,26 @@ participant link, holds keys, and the lander in the frames it receives responds 
 
 from __future__ import annotations
 
-import os
-import shutil
 import time
 from pathlib import Path
 
 import pytest
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import FixedBlocks, LiveServer, add_participants, settings_for, spec, test_controller
 from ida_study.app.main import create_app
 from ida_study.app.models import Episode, Step
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts"
 
 pytestmark = pytest.mark.browser
 
 
-def _require_chromium() -> None:
-    if shutil.which(CHROMIUM) is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but {CHROMIUM} is missing: install Debian's chromium package")
-        pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)")
-
 
 @pytest.fixture()
 def browser():
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:

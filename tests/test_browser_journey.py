@@ -4,12 +4,11 @@ progress. Screenshots go to test-artifacts/."""
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import pytest
 import yaml
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer, test_controller
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
@@ -19,20 +18,11 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from study_support import DEMO
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "journey"
 ADMIN = "browser-admin-token"
 
 pytestmark = pytest.mark.browser
 
-
-def _require_chromium() -> None:
-    if shutil.which(CHROMIUM) is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but {CHROMIUM} is missing: install Debian's chromium package")
-        pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)")
 
 
 def _short_demo(tmp_path: Path) -> Path:
@@ -71,7 +61,7 @@ def _screen(page, name: str, timeout_ms: int = 60_000) -> None:
 
 
 def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     settings = Settings(db=f"sqlite:///{tmp_path / 'journey.db'}", protocol=_short_demo(tmp_path), admin_token=ADMIN)
@@ -216,7 +206,7 @@ def test_participant_walks_demo_while_admin_watches(tmp_path: Path) -> None:
 
 def test_untouched_slider_is_not_an_answer_and_declining_ends_politely(tmp_path: Path) -> None:
     """Sliders show no thumb and count as unanswered until touched; declining consent ends the study."""
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
     from study_support import client_for, enrol, make_app, walk
 
@@ -279,7 +269,7 @@ def test_untouched_slider_is_not_an_answer_and_declining_ends_politely(tmp_path:
 
 def test_admin_creates_links_excludes_and_downloads(tmp_path: Path) -> None:
     """The dashboard's forms: single-use links, exclusion with a reason, the export download."""
-    _require_chromium()
+    require_chromium()
     import zipfile
 
     from playwright.sync_api import expect, sync_playwright

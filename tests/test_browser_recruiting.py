@@ -6,12 +6,11 @@ test-artifacts/recruiting/."""
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import pytest
 import yaml
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer, test_controller
 from ida_study.app.config import Settings
 from ida_study.app.main import create_app
@@ -21,19 +20,10 @@ from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 from study_support import DEMO
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "recruiting"
 
 pytestmark = pytest.mark.browser
 
-
-def _require_chromium() -> None:
-    if shutil.which(CHROMIUM) is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but {CHROMIUM} is missing: install Debian's chromium package")
-        pytest.skip(f"{CHROMIUM} not installed (apt-get install -y chromium)")
 
 
 def _shot(page, name: str) -> None:
@@ -67,7 +57,7 @@ def _participant(settings, token: str) -> Participant:
 
 
 def test_phone_refused_and_decliner_reopening_the_link(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     app, settings, open_path, _previews = _app(tmp_path)
@@ -129,7 +119,7 @@ def test_phone_refused_and_decliner_reopening_the_link(tmp_path: Path) -> None:
 
 
 def test_preview_of_one_condition_and_a_withdrawal_from_the_game(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     app, settings, open_path, previews = _app(tmp_path)
@@ -196,7 +186,7 @@ def test_preview_of_one_condition_and_a_withdrawal_from_the_game(tmp_path: Path)
 
 
 def test_completion_code_with_copy_button_and_quality_signals(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     app, settings, _open_path, previews = _app(tmp_path)
@@ -252,7 +242,7 @@ _SET_HIDDEN = """(hidden) => {
 
 
 def test_hidden_tab_pauses_the_episode_and_the_hidden_time_is_stored(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     import httpx
     from playwright.sync_api import expect, sync_playwright
 
@@ -309,7 +299,7 @@ def test_hidden_tab_pauses_the_episode_and_the_hidden_time_is_stored(tmp_path: P
 
 
 def test_dashboard_shows_preview_links_test_badges_and_flags(tmp_path: Path) -> None:
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     app, settings, open_path, previews = _app(tmp_path)

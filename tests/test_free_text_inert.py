@@ -4,21 +4,19 @@ and in the analysis report's HTML, and runs nowhere."""
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 from urllib.parse import quote
 
 import pytest
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer
 from ida_study.study import journey
 from study_support import ADMIN, AUTH, answers_for, client_for, enrol, make_app, step
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking"]
-ID_PAYLOAD = '<img src=x onerror="window.__pwned=1">'
+# (not wholly in <...>: an id like "<PROLIFIC_PID>" is an unfilled placeholder and enrols nobody)
+ID_PAYLOAD = 'p1<img src=x onerror="window.__pwned=1">'
 TEXT_PAYLOAD = "<script>window.__pwned=2</script><b>bold</b>"
 REASON_PAYLOAD = '<iframe src="javascript:window.__pwned=3"></iframe>'
 
@@ -48,10 +46,7 @@ def _participant_with_payloads(client, study) -> int:
 
 @pytest.mark.browser
 def test_the_dashboard_shows_html_in_ids_answers_and_reasons_as_text(tmp_path: Path) -> None:
-    if shutil.which(CHROMIUM) is None:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI is set but {CHROMIUM} is missing")
-        pytest.skip(f"{CHROMIUM} not installed")
+    require_chromium()
     from playwright.sync_api import expect, sync_playwright
 
     app, study = make_app(tmp_path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from browser_support import sign_in, wait_until
 from fastapi.testclient import TestClient
 from game_support import FixedBlocks, LiveServer, add_participants, run_episode_over, spec, test_controller
 from ida_study.app.config import Settings
@@ -48,9 +49,10 @@ def test_replay_reproduces_the_played_frames_and_catches_tampering(tmp_path):
 
 @pytest.mark.browser
 def test_replay_page_draws_the_episode(tmp_path):
-    from test_browser_game import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, _require_chromium
+    from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
+    from test_browser_game import ARTIFACTS
 
-    _require_chromium()
+    require_chromium()
     from playwright.sync_api import sync_playwright
 
     settings, app = _app(tmp_path, mode="pilot")
@@ -63,9 +65,9 @@ def test_replay_page_draws_the_episode(tmp_path):
     with LiveServer(app2) as server, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         page = browser.new_page()
-        page.goto(f"{server.url}/admin/login?token=test-admin")  # the dashboard's login sets the cookie
+        sign_in(page, server.url, "test-admin")
         page.goto(f"{server.url}/static/replay.html?episode=1")
-        page.wait_for_function("window.replayReady === true", timeout=10_000)
+        wait_until(page, "window.replayReady === true")
         assert page.locator("#info").inner_text().startswith("stored steps reproduce the flight.")
         page.locator("#scrub").fill("40")
         page.screenshot(path=str(ARTIFACTS / "replay_step40.png"))
