@@ -125,18 +125,23 @@ def _demos(args) -> int:
     return 0
 
 
+def _train_on_demos(args, train, cfg) -> int:
+    """Run a copilot's ``train(demos, cfg, run_dir, out)`` on ``args.demos``; prints its summary."""
+    if not args.demos.exists():
+        print(f"error: demonstrations not found at {args.demos}; run `ida-study train demos` first")
+        return 2
+    summary = train(args.demos, cfg, args.run_dir, args.out)
+    print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
+    return 0
+
+
 def _copilot(args) -> int:
     from ida_study.train.copilot import CopilotConfig, train_copilot
 
     cfg = CopilotConfig.quick() if args.quick else CopilotConfig()
     if args.steps:
         cfg.steps = args.steps
-    if not args.demos.exists():
-        print(f"error: demonstrations not found at {args.demos}; run `ida-study train demos` first")
-        return 2
-    summary = train_copilot(args.demos, cfg, args.run_dir, args.out)
-    print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
-    return 0
+    return _train_on_demos(args, train_copilot, cfg)
 
 
 def _corruption(text: str) -> tuple[float, float, float]:
@@ -158,12 +163,7 @@ def _mlp_copilot(args) -> int:
         cfg.corruption = args.corruption
     if args.steps:
         cfg.steps = args.steps
-    if not args.demos.exists():
-        print(f"error: demonstrations not found at {args.demos}; run `ida-study train demos` first")
-        return 2
-    summary = train_mlp_copilot(args.demos, cfg, args.run_dir, args.out)
-    print(json.dumps({k: v for k, v in summary.items() if k != "config"}))
-    return 0
+    return _train_on_demos(args, train_mlp_copilot, cfg)
 
 
 def _penalty(args) -> int:

@@ -168,11 +168,16 @@ class RankingItem(_Item):
     expect: None = None
 
 
-def _item_kind(value: object) -> str:
-    # Items without a ``kind`` are Likert items, the common case.
-    if isinstance(value, dict):
-        return str(value.get("kind", "likert"))
-    return str(getattr(value, "kind", "likert"))
+def _kind(default: str):
+    """The discriminator of a tagged union: the ``kind`` of a raw mapping or a model, else ``default``."""
+    def kind_of(value: object) -> str:
+        if isinstance(value, dict):
+            return str(value.get("kind", default))
+        return str(getattr(value, "kind", default))
+    return kind_of
+
+
+_item_kind = _kind("likert")  # items without a ``kind`` are Likert items, the common case
 
 
 Item = Annotated[
@@ -303,10 +308,7 @@ class CompletionPage(_Page):
     _https = field_validator("redirect_url")(https_url)
 
 
-def _page_kind(value: object) -> str:
-    if isinstance(value, dict):
-        return str(value.get("kind", ""))
-    return str(getattr(value, "kind", ""))
+_page_kind = _kind("")
 
 
 Page = Annotated[

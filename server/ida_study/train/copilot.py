@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from ida_study.diffusion import DiffusionConfig, DiffusionCopilot
+from ida_study.train.demos import load_split
 
 
 @dataclass
@@ -39,13 +40,7 @@ def _heldout_loss(model: DiffusionCopilot, s: torch.Tensor, a: torch.Tensor, see
 
 def train_copilot(demos: Path, cfg: CopilotConfig, run_dir: Path, out: Path) -> dict:
     torch.set_num_threads(1)
-    data = np.load(demos)
-    states = torch.from_numpy(data["states"])
-    actions = torch.from_numpy(data["actions"])
-    n = len(states)
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed))
-    n_hold = max(1, int(cfg.holdout * n))
-    hold, train = perm[:n_hold], perm[n_hold:]
+    states, actions, train, hold = load_split(demos, cfg.seed, cfg.holdout)
     s_tr, a_tr, s_ho, a_ho = states[train], actions[train], states[hold], actions[hold]
 
     torch.manual_seed(cfg.seed)
@@ -85,7 +80,7 @@ def train_copilot(demos: Path, cfg: CopilotConfig, run_dir: Path, out: Path) -> 
                         "step": step, "rng": torch.get_rng_state()}, run_dir / "tmp.pt")
             (run_dir / "tmp.pt").replace(ckpt)
     model.eval()
-    summary = {"steps": step, "pairs": int(n), "heldout_loss": _heldout_loss(model, s_ho, a_ho, cfg.seed),
+    summary = {"steps": step, "pairs": len(states), "heldout_loss": _heldout_loss(model, s_ho, a_ho, cfg.seed),
                "config": asdict(cfg)}
     model.save(out, extra={"training": summary})
     print(f"[copilot] wrote {out}: held-out loss {summary['heldout_loss']:.4f}", flush=True)

@@ -84,3 +84,15 @@ def collect_demos(expert: Expert, cfg: DemoConfig, out: Path) -> dict:
                "seed": cfg.seed, "exploring_start": cfg.exploring_start}
     print(f"[demos] wrote {out}: {summary}", flush=True)
     return summary
+
+
+def load_split(demos: Path, seed: int, holdout: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The demonstrations file's (states, actions) as tensors, and a seeded split of their indices
+    into (train, held out): the same pairs are held out by every copilot trained with ``seed``."""
+    data = np.load(demos)
+    states = torch.from_numpy(data["states"])
+    actions = torch.from_numpy(data["actions"])
+    n = len(states)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    n_hold = max(1, int(holdout * n))
+    return states, actions, perm[n_hold:], perm[:n_hold]

@@ -28,6 +28,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from ida_study.baselines import MLPCopilot
+from ida_study.train.demos import load_split
 
 
 @dataclass
@@ -70,13 +71,7 @@ def _heldout(model: MLPCopilot, s, a, idx, all_actions, cfg: MLPCopilotConfig) -
 
 def train_mlp_copilot(demos: Path, cfg: MLPCopilotConfig, run_dir: Path, out: Path) -> dict:
     torch.set_num_threads(1)
-    data = np.load(demos)
-    states = torch.from_numpy(data["states"])
-    actions = torch.from_numpy(data["actions"])
-    n = len(states)
-    perm = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed))
-    n_hold = max(1, int(cfg.holdout * n))
-    hold, train = perm[:n_hold], perm[n_hold:]
+    states, actions, train, hold = load_split(demos, cfg.seed, cfg.holdout)
 
     torch.manual_seed(cfg.seed)
     model = MLPCopilot(cfg.hidden)
@@ -118,7 +113,7 @@ def train_mlp_copilot(demos: Path, cfg: MLPCopilotConfig, run_dir: Path, out: Pa
             (run_dir / "tmp.pt").replace(ckpt)
     bar.close()
     model.eval()
-    summary = {"steps": step, "pairs": int(n),
+    summary = {"steps": step, "pairs": len(states),
                "heldout_mse": _heldout(model, states[hold], actions[hold], hold, actions, cfg),
                "config": asdict(cfg)}
     model.save(out, extra={"training": summary})
