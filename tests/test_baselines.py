@@ -211,6 +211,15 @@ def test_eval_runs_the_baselines_on_the_shipped_weights(mode, capsys):
     assert r["intervention_rate"] == 1.0 if mode == "mlp_copilot" else 0.0 <= r["intervention_rate"] <= 1.0
 
 
+def test_shipped_expert_meets_the_bar_on_the_must_show_seeds(shipped):
+    """Issue 15's must-show: the expert alone lands at least 95 % over 180 episodes from seed 5
+    (docs/model_card.md has the 900-episode checks on other seeds, with every pad)."""
+    r = evaluate(shipped, "expert", "pilot", 180, seed=5)
+    assert r["success_rate"] >= 0.95, r["success_rate"]
+    assert r["crash_rate"] <= 0.02, r["crash_rate"]
+    assert min(r["success_by_pad"].values()) >= 0.9, r["success_by_pad"]
+
+
 def test_human_pilot_alone_lands_rarely(shipped):
     r = evaluate(shipped, "human", "pilot", 90, seed=11)
     assert 0.05 <= r["success_rate"] <= 0.30, r["success_rate"]

@@ -37,7 +37,7 @@ from ida_study.expert import Expert
 PILOTS = ("expert", "noisy", "laggy", "keyboard", "human")
 
 # The human pilot's calibrated defaults (see the module docstring and docs/model_card.md).
-HUMAN_DEFAULTS = {"delay": 9, "aim_sd": 0.15, "key_sd": 0.15, "hold": 2, "lapse": 0.02}
+HUMAN_DEFAULTS = {"delay": 8, "aim_sd": 0.15, "key_sd": 0.15, "hold": 2, "lapse": 0.02}
 
 
 def quantize_keys(action: np.ndarray) -> np.ndarray:
