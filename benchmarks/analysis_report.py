@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from analysis_support import build_study_db  # noqa: E402
 from ida_analysis import analyze, measures_from_db, write_report  # noqa: E402
-from ida_study.app.db import make_engine  # noqa: E402
+from ida_study.store.db import make_engine  # noqa: E402
 
 
 def main() -> int:

@@ -187,9 +187,9 @@ class DelayProxy:
 def serve(db: str, port: int, sps: int, step_limit: int, episodes: int, workers: int) -> None:
     """The benchmark server: each participant plays one IDA block, drawn as its display says."""
     import uvicorn
-    from ida_study.app.config import Settings
     from ida_study.app.game.sim import open_simulator_process
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
+    from ida_study.store.settings import Settings
     from ida_study.study.blockspec import BlockSpec
 
     spec = BlockSpec(participant_id=0, kind="test", block_index=0, condition_id="ida", label="C", mode="ida",
@@ -236,8 +236,8 @@ def display_of(mode: str):
 
 def participants(db: str, modes: list[str]) -> list[str]:
     """One participant (in a block) per mode; returns their tokens."""
-    from ida_study.app.db import init_db, make_engine, session_factory, transaction
-    from ida_study.app.models import Participant, ProtocolVersion
+    from ida_study.store.db import init_db, make_engine, session_factory, transaction
+    from ida_study.store.models import Participant, ProtocolVersion
 
     engine = make_engine(db)
     init_db(engine)

@@ -22,7 +22,7 @@ from pathlib import Path
 
 CHILD = r"""
 import json, resource, sys, time
-from ida_study.app.db import make_engine
+from ida_study.store.db import make_engine
 from ida_study.export import export_tables, write_export
 engine = make_engine(sys.argv[2])
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -39,9 +39,9 @@ print(json.dumps({"seconds": dt, "peak_kib": resource.getrusage(resource.RUSAGE_
 
 def build(db: Path, n_steps: int) -> None:
     """A study database with n_steps step rows, 1000 per episode, 30 episodes per participant."""
-    from ida_study.app.db import init_db, make_engine, session_factory
-    from ida_study.app.models import Block, Episode, Participant, ProtocolVersion, Step
     from ida_study.export import STEP_COLUMNS
+    from ida_study.store.db import init_db, make_engine, session_factory
+    from ida_study.store.models import Block, Episode, Participant, ProtocolVersion, Step
     from sqlalchemy import insert
 
     engine = make_engine(f"sqlite:///{db}")

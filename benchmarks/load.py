@@ -93,8 +93,8 @@ def serve(db: str, port: int, sps: int, torch_threads: int, inference: str, work
     """The benchmark server: the real app, every participant in an endless IDA block."""
     import uvicorn
     from fastapi import FastAPI
-    from ida_study.app.config import Settings
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
+    from ida_study.store.settings import Settings
     from ida_study.study.blockspec import BlockSpec
 
     spec = BlockSpec(participant_id=0, kind="test", block_index=0, condition_id="ida", label="C", mode="ida",
@@ -199,8 +199,8 @@ def _free_port() -> int:
 
 
 def _participants(db: str, n: int) -> list[str]:
-    from ida_study.app.db import init_db, make_engine, session_factory, transaction
-    from ida_study.app.models import Participant, ProtocolVersion
+    from ida_study.store.db import init_db, make_engine, session_factory, transaction
+    from ida_study.store.models import Participant, ProtocolVersion
 
     engine = make_engine(db)
     init_db(engine)

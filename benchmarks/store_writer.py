@@ -27,9 +27,9 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from ida_study.app.db import init_db, make_engine, session_factory  # noqa: E402
 from ida_study.app.game.writer import EpisodeHandle, GameWriter  # noqa: E402
-from ida_study.app.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion  # noqa: E402
+from ida_study.store.db import init_db, make_engine, session_factory  # noqa: E402
+from ida_study.store.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion  # noqa: E402
 from pg_support import private_cluster  # noqa: E402
 
 

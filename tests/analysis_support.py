@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic
-from ida_study.app import models as m
-from ida_study.app.db import init_db, make_engine, session_factory, transaction
 from ida_study.envs import GoalLunarLander
+from ida_study.store import models as m
+from ida_study.store.db import init_db, make_engine, session_factory, transaction
 
 CONDITIONS = [("pilot", "A", "pilot"), ("copilot", "B", "copilot"), ("ida", "C", "ida")]
 SNAPSHOT = """name: rehearsal

@@ -9,9 +9,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from ida_study.app.config import Settings
-from ida_study.app.db import init_db, make_engine, session_factory, transaction
-from ida_study.app.models import Participant, ProtocolVersion
+from ida_study.store.db import init_db, make_engine, session_factory, transaction
+from ida_study.store.models import Participant, ProtocolVersion
+from ida_study.store.settings import Settings
 from ida_study.study.blockspec import BlockSpec
 from sqlalchemy.orm import Session
 

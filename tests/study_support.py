@@ -11,9 +11,9 @@ import yaml
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from fastapi.testclient import TestClient
-from ida_study.app.config import Settings
-from ida_study.app.db import make_engine
-from ida_study.app.models import Block, Episode, Participant
+from ida_study.store.db import make_engine
+from ida_study.store.models import Block, Episode, Participant
+from ida_study.store.settings import Settings
 from ida_study.study import journey
 from ida_study.study.setup import StudyContext, install_study, open_study
 from sqlalchemy import select

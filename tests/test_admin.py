@@ -10,9 +10,9 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from ida_study.app.config import Settings
-from ida_study.app.models import AdminSession, Connection, Participant
 from ida_study.app.routes import admin as admin_routes
+from ida_study.store.models import AdminSession, Connection, Participant
+from ida_study.store.settings import Settings
 from ida_study.study.setup import ensure_admin_token, startup_message
 from sqlalchemy import select
 from study_support import ADMIN, AUTH, client_for, enrol, make_app, play_block, walk
@@ -247,7 +247,7 @@ def test_generated_admin_token_is_stored_privately_and_reused(tmp_path: Path) ->
 
 
 def test_startup_message_names_the_token_file_not_the_token(tmp_path: Path) -> None:
-    from ida_study.app.db import make_engine
+    from ida_study.store.db import make_engine
     from ida_study.study.setup import open_study
     from study_support import DEMO
 

@@ -16,8 +16,8 @@ import pandas as pd
 import pytest
 from analysis_support import build_study_db
 from ida_analysis import WilcoxonOptions, analyze, measures_from_db, sentence
-from ida_study.app.db import make_engine
 from ida_study.cli import main
+from ida_study.store.db import make_engine
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "analysis"
 

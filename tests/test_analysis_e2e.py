@@ -14,9 +14,9 @@ import pandas as pd
 import pytest
 import yaml
 from game_support import LiveServer, test_controller
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
 from ida_study.bots import run_bots
+from ida_study.store.settings import Settings
 from ida_study.study.links import link_path, open_link_for
 
 ROOT = Path(__file__).resolve().parents[1]

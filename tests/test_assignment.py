@@ -8,8 +8,8 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
-from ida_study.app.db import init_db, make_engine, session_factory
-from ida_study.app.models import Connection, Participant, ProtocolVersion
+from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.models import Connection, Participant, ProtocolVersion
 from ida_study.study.assignment import assign, least_filled, order_counts
 from ida_study.study.counterbalance import order_table
 from ida_study.study.protocol import load_protocol
@@ -164,7 +164,7 @@ def test_same_link_returns_same_assignment_through_http(tmp_path: Path) -> None:
 
 
 def test_stale_participants_are_marked_abandoned_and_resume_on_return(tmp_path: Path) -> None:
-    from ida_study.app.models import Transition
+    from ida_study.store.models import Transition
 
     app, study = make_app(tmp_path, protocol=fast_paper(tmp_path), stale_after_s=60.0)
     client = client_for(app)

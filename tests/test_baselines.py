@@ -250,7 +250,7 @@ def test_live_game_episode_in_each_baseline_mode(tmp_path, shipped, mode):
     from fastapi.testclient import TestClient
     from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
     from ida_study.app.main import create_app
-    from ida_study.app.models import Episode, Step
+    from ida_study.store.models import Episode, Step
     from sqlalchemy import create_engine, select
     from sqlalchemy.orm import Session
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 import yaml
 from game_support import LiveServer, test_controller
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import Answer, Block, Connection, Episode, Participant, Step
 from ida_study.bots import DESKTOP, run_bots
+from ida_study.store.models import Answer, Block, Connection, Episode, Participant, Step
+from ida_study.store.settings import Settings
 from ida_study.study.links import link_path
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session

@@ -21,9 +21,9 @@ from game_support import (
     spec,
     test_controller,
 )
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import DisplayStall, Episode, Step
+from ida_study.store.models import DisplayStall, Episode, Step
+from ida_study.store.settings import Settings
 from ida_study.study.protocol import Display
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session

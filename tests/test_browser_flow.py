@@ -12,9 +12,9 @@ import pytest
 import yaml
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer, test_controller
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
 from ida_study.export import export_tables
+from ida_study.store.settings import Settings
 from ida_study.study.links import link_path, open_link_for
 from sqlalchemy import create_engine
 from study_support import SHOWCASE

@@ -10,7 +10,7 @@ import pytest
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import FixedBlocks, LiveServer, add_participants, settings_for, spec, test_controller
 from ida_study.app.main import create_app
-from ida_study.app.models import Episode, Step
+from ida_study.store.models import Episode, Step
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
@@ -139,7 +139,7 @@ def test_browser_participant_link_to_practice_flight(tmp_path, browser):
     """From the participant link through the study page: consent, the input check against the
     server's echo, then the practice episode flown with the keys, until the journey moves on."""
     import yaml
-    from ida_study.app.config import Settings
+    from ida_study.store.settings import Settings
     from ida_study.study.links import link_path, open_link_for
 
     ARTIFACTS.mkdir(exist_ok=True)

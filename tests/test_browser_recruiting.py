@@ -12,9 +12,9 @@ import pytest
 import yaml
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium
 from game_support import LiveServer, test_controller
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import DataDeletion, Episode, Participant, QualityEvent
+from ida_study.store.models import DataDeletion, Episode, Participant, QualityEvent
+from ida_study.store.settings import Settings
 from ida_study.study.links import link_path, open_link_for, preview_links_for
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session

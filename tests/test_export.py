@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from ida_study.app.models import Episode, Step
 from ida_study.cli import main as cli
 from ida_study.export import COLUMNS, STEP_COLUMNS, TABLES, export_tables, export_zip, write_export
+from ida_study.store.models import Episode, Step
 from sqlalchemy import insert, select
 from study_support import ROOT, client_for, enrol, make_app, walk
 

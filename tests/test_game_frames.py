@@ -49,7 +49,7 @@ def test_the_step_row_puts_each_value_under_its_column():
     its own column."""
     import time
 
-    from ida_study.app.models import STEP_FIELDS, Step
+    from ida_study.store.models import STEP_FIELDS, Step
 
     assert STEP_FIELDS == tuple(c.name for c in Step.__table__.columns)[2:]  # id, episode_id first
     s = GameSession(1, replace(spec("pilot"), step_limit=300, steps_per_second=50), 1, 0, _NoWriter(),

@@ -14,7 +14,7 @@ from game_support import (
     test_controller,
 )
 from ida_study.app.main import create_app
-from ida_study.app.models import Block, Connection, Episode, Participant, Step
+from ida_study.store.models import Block, Connection, Episode, Participant, Step
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 

@@ -8,9 +8,9 @@ import pytest
 from browser_support import sign_in, wait_until
 from fastapi.testclient import TestClient
 from game_support import FixedBlocks, LiveServer, add_participants, run_episode_over, spec, test_controller
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import Episode, Step
+from ida_study.store.models import Episode, Step
+from ida_study.store.settings import Settings
 from sqlalchemy import create_engine, select, update
 from sqlalchemy.orm import Session
 

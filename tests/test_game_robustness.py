@@ -16,7 +16,7 @@ from game_support import (
     test_controller,
 )
 from ida_study.app.main import create_app
-from ida_study.app.models import Connection, DisplayStall, Episode, Step
+from ida_study.store.models import Connection, DisplayStall, Episode, Step
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
@@ -183,7 +183,7 @@ def test_after_a_server_crash_open_episodes_are_aborted_and_finished_blocks_clos
     was saved but whose end was not. The next connect repairs both from the database alone."""
     from datetime import UTC, datetime
 
-    from ida_study.app.models import STEP_FIELDS, Block
+    from ida_study.store.models import STEP_FIELDS, Block
 
     settings = settings_for(tmp_path)
     (pid_a, token_a), (pid_b, token_b) = add_participants(settings.db, 2)

@@ -13,8 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
 from ida_study.app.main import create_app
-from ida_study.app.models import Episode, Step
 from ida_study.inference import InferenceError, WorkerProcess
+from ida_study.store.models import Episode, Step
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect

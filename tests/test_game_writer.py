@@ -6,10 +6,10 @@ from __future__ import annotations
 import time
 
 from game_support import add_participants
-from ida_study.app.db import make_engine
 from ida_study.app.game.session import _end_episode, _insert_episode
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
-from ida_study.app.models import Block, Episode, Step
+from ida_study.store.db import make_engine
+from ida_study.store.models import Block, Episode, Step
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from ida_study.app.models import Answer, Link, Participant, ProtocolVersion, Transition
 from ida_study.envs import PAD_POSITIONS
+from ida_study.store.models import Answer, Link, Participant, ProtocolVersion, Transition
 from ida_study.study import journey
 from sqlalchemy import func, select
 from study_support import (
@@ -581,7 +581,7 @@ def test_timeouts_and_min_seconds_are_checked_by_the_server(tmp_path: Path) -> N
     what was answered, required or not, and the page visit says the timeout happened."""
     from datetime import timedelta
 
-    from ida_study.app.models import PageVisit
+    from ida_study.store.models import PageVisit
     from study_support import SHOWCASE
 
     app, study = make_app(tmp_path, protocol=SHOWCASE)

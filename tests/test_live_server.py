@@ -15,7 +15,7 @@ import httpx
 import pytest
 from ida_study.app.game.hub import OUTBOX_FRAME_LIMIT
 from ida_study.app.game.recovery import UNCLEAN_STOP
-from ida_study.app.models import Connection, Episode, Participant, Step
+from ida_study.store.models import Connection, Episode, Participant, Step
 from ida_study.study.assignment import as_utc
 from live_support import AUTH, ServeProcess, alive, pilot_protocol
 from sqlalchemy import create_engine, func, select

@@ -13,9 +13,9 @@ import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from ida_study.app import migrations as m
-from ida_study.app.db import Base, init_db, make_engine
 from ida_study.cli import main
+from ida_study.store import migrations as m
+from ida_study.store.db import Base, init_db, make_engine
 from sqlalchemy import MetaData, insert, inspect, select, text
 from study_support import DEMO, client_for, make_app, walk
 

@@ -7,10 +7,10 @@ from datetime import UTC, datetime, timedelta
 
 from fastapi.testclient import TestClient
 from game_support import add_participants, settings_for
-from ida_study.app.db import init_db, make_engine, session_factory
 from ida_study.app.game.recovery import UNCLEAN_STOP, close_open_episodes, recover
 from ida_study.app.main import create_app
-from ida_study.app.models import STEP_FIELDS, Block, Connection, Episode, Participant, Step
+from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.models import STEP_FIELDS, Block, Connection, Episode, Participant, Step
 from ida_study.study.assignment import Presence
 from sqlalchemy import select
 

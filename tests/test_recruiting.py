@@ -18,9 +18,10 @@ import yaml
 from game_support import LiveServer, test_controller
 from ida_analysis import AnalysisError, measures_from_db
 from ida_analysis.exclusions import apply_rules, parse_rules
-from ida_study.app.config import Settings
 from ida_study.app.main import create_app
-from ida_study.app.models import (
+from ida_study.cli import main as cli
+from ida_study.export import export_tables
+from ida_study.store.models import (
     Answer,
     DataDeletion,
     Episode,
@@ -29,8 +30,7 @@ from ida_study.app.models import (
     QualityEvent,
     Transition,
 )
-from ida_study.cli import main as cli
-from ida_study.export import export_tables
+from ida_study.store.settings import Settings
 from ida_study.study.assignment import order_counts
 from ida_study.study.links import link_path, open_link_for
 from ida_study.study.privacy import is_placeholder, load_salt, pseudonym, salt_file
@@ -452,7 +452,7 @@ def test_dashboard_download_leaves_tests_out_and_pseudonymises(tmp_path: Path) -
 
 
 def test_input_to_frame_latency_from_steps_and_the_clock_offset(tmp_path: Path) -> None:
-    from ida_study.app.models import STEP_FIELDS, Step
+    from ida_study.store.models import STEP_FIELDS, Step
 
     app, study = make_app(tmp_path)
     client = client_for(app)

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import yaml
-from ida_study.app.db import init_db, make_engine
+from ida_study.store.db import init_db, make_engine
 from sqlalchemy import text
 
 REPO = Path(__file__).resolve().parents[1]

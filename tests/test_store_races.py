@@ -8,8 +8,8 @@ import multiprocessing as mp
 from collections import Counter
 from pathlib import Path
 
-from ida_study.app.db import init_db, make_engine, session_factory
-from ida_study.app.models import Link, Participant
+from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.models import Link, Participant
 from ida_study.study.counterbalance import order_table
 from ida_study.study.links import create_single_links, enrol, open_link_for
 from ida_study.study.setup import register_protocol

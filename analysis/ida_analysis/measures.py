@@ -70,8 +70,8 @@ def load_tables(engine: Engine) -> dict[str, pd.DataFrame]:
     CSV export, docs/export.md), plus the five step columns the plots use, for IDA episodes only
     (the full steps table of a study can run to millions of rows). The single place the analysis
     reads the database."""
-    from ida_study.app import models as m
     from ida_study.export import export_tables
+    from ida_study.store import models as m
 
     tables = export_tables(engine, ("protocol_versions", "participants", "episodes", "answers"))
     ida_eps = tables["episodes"].loc[tables["episodes"]["mode"] == "ida", "episode_id"].tolist()

@@ -25,7 +25,8 @@ import pandas as pd
 from sqlalchemy import JSON, DateTime, func, select
 from sqlalchemy.engine import Engine
 
-from ida_study.app.models import (
+from ida_study.quality import EPISODE_QUALITY, PARTICIPANT_QUALITY, episode_quality, participant_quality
+from ida_study.store.models import (
     STEP_FIELDS,
     Answer,
     Block,
@@ -41,7 +42,6 @@ from ida_study.app.models import (
     Step,
     Transition,
 )
-from ida_study.quality import EPISODE_QUALITY, PARTICIPANT_QUALITY, episode_quality, participant_quality
 from ida_study.study.privacy import load_salt, pseudonym
 
 STEP_COLUMNS = list(STEP_FIELDS)  # every Step column but id and episode_id, in table order

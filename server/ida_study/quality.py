@@ -21,7 +21,7 @@ import pandas as pd
 from sqlalchemy import case, func, select
 from sqlalchemy.engine import Connection as DBConnection
 
-from ida_study.app.models import Episode, Participant, QualityEvent, Step
+from ida_study.store.models import Episode, Participant, QualityEvent, Step
 
 EPISODE_QUALITY = ["hidden_s", "unfocused_s", "input_steps", "any_input"]
 PARTICIPANT_QUALITY = ["duration_s", "rtt_p50_ms", "rtt_p95_ms", "input_latency_p50_ms", "input_latency_p95_ms",

@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
-from ida_study.app.models import STEP_FIELDS, Episode, Participant
+from ida_study.store.models import STEP_FIELDS, Episode, Participant
 from ida_study.study import journey
 from ida_study.study.links import create_single_links
 from sqlalchemy import select

@@ -16,14 +16,14 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from ida_study.app import http
-from ida_study.app.config import Settings
-from ida_study.app.db import init_db, make_engine
 from ida_study.app.game.hub import BlockSource, GameHub
 from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.routes import game
 from ida_study.control import Controller, load_controller
+from ida_study.store.db import init_db, make_engine
+from ida_study.store.settings import Settings
 
 log = logging.getLogger("ida_study.app")
 

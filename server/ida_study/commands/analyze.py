@@ -101,7 +101,7 @@ def _engine(url: str):
     from sqlalchemy import inspect
     from sqlalchemy.exc import ArgumentError, OperationalError
 
-    from ida_study.app.db import make_engine
+    from ida_study.store.db import make_engine
 
     if url.startswith("sqlite:///") and not url.startswith("sqlite:///:memory:"):
         path = Path(url.removeprefix("sqlite:///"))
@@ -115,7 +115,7 @@ def _engine(url: str):
     need = {"participants", "episodes", "blocks", "answers", "steps", "protocol_versions"}
     if not need <= tables:
         raise AnalysisError(f"--db {url}: not a study database (missing tables {', '.join(sorted(need - tables))})")
-    from ida_study.app.migrations import SchemaError, require_current
+    from ida_study.store.migrations import SchemaError, require_current
 
     try:
         require_current(engine)

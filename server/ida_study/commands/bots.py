@@ -43,7 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _served_protocol() -> Path | None:
     """The protocol file `ida-study serve` would run here, if it exists."""
-    from ida_study.app.config import Settings
+    from ida_study.store.settings import Settings
 
     path = Settings().protocol
     return path if path.is_file() else None

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ida_study.app import migrations as m
+    from ida_study.store import migrations as m
 
     if args.db_command == "history":
         head = m.head_revision()
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from sqlalchemy.exc import ArgumentError, OperationalError
 
-    from ida_study.app.db import make_engine
+    from ida_study.store.db import make_engine
 
     url = args.db or "sqlite:///ida_study.db"
     try:

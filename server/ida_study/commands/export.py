@@ -31,9 +31,9 @@ def run(args: argparse.Namespace) -> int:
     from sqlalchemy import inspect
     from sqlalchemy.exc import ArgumentError, OperationalError
 
-    from ida_study.app.config import Settings
-    from ida_study.app.db import make_engine
     from ida_study.export import ExportOptions, count_tests, export_zip, write_export
+    from ida_study.store.db import make_engine
+    from ida_study.store.settings import Settings
     from ida_study.study.privacy import load_salt
 
     if args.db is None:
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"export: {args.db} is not an IDA Study database (no table {', '.join(sorted(missing))})", file=sys.stderr)
         return 2
-    from ida_study.app.migrations import SchemaError, require_current
+    from ida_study.store.migrations import SchemaError, require_current
 
     try:
         require_current(engine)

@@ -8,8 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from ida_study.app.config import Settings
 from ida_study.commands.analyze import _engine, add_test_options, options_from_args
+from ida_study.store.settings import Settings
 
 DEFAULT_PROTOCOL = Settings.model_fields["protocol"].default  # the server's default protocol
 

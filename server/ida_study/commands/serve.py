@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Check the protocol and weights, print the links, then serve until interrupted."""
-    from ida_study.app.config import Settings
+    from ida_study.store.settings import Settings
     from ida_study.study.protocol import ProtocolError, load_protocol
 
     overrides = {k: v for k, v in dict(protocol=args.protocol, db=args.db, host=args.host, port=args.port,
@@ -62,7 +62,7 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     from sqlalchemy.engine import make_url
 
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
-    from ida_study.app.migrations import SchemaError
+    from ida_study.store.migrations import SchemaError
     from ida_study.study.setup import startup_message
 
     shown = make_url(settings.db).render_as_string(hide_password=True)

@@ -22,7 +22,7 @@ from datetime import UTC, datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import Connection, Participant, ProtocolVersion
+from ida_study.store.models import Connection, Participant, ProtocolVersion
 from ida_study.study.counterbalance import block_sequence, order_table
 from ida_study.study.protocol import Protocol
 

@@ -26,7 +26,7 @@ import markdown as md
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import Block, Episode, PageVisit, Participant, Transition
+from ida_study.store.models import Block, Episode, PageVisit, Participant, Transition
 from ida_study.study import device as dev
 from ida_study.study import input_check
 from ida_study.study import questionnaire as qn

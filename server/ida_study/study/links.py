@@ -22,8 +22,8 @@ from datetime import UTC, datetime
 from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
-from ida_study.app.db import begin_write
-from ida_study.app.models import Link, Participant, ProtocolVersion
+from ida_study.store.db import begin_write
+from ida_study.store.models import Link, Participant, ProtocolVersion
 from ida_study.study import journey
 from ida_study.study.assignment import Assignment, assign
 from ida_study.study.counterbalance import block_sequence, order_table

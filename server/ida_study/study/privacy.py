@@ -24,7 +24,7 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import (
+from ida_study.store.models import (
     Answer,
     Block,
     Connection,

@@ -28,7 +28,7 @@ import markdown as md
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import Answer
+from ida_study.store.models import Answer
 from ida_study.study.errors import ErrorKind, JourneyError
 from ida_study.study.flow import (
     Check,

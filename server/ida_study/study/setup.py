@@ -19,9 +19,9 @@ from sqlalchemy import select
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-from ida_study.app.config import Settings
-from ida_study.app.db import init_db, session_factory, transaction
-from ida_study.app.models import ProtocolVersion
+from ida_study.store.db import init_db, session_factory, transaction
+from ida_study.store.models import ProtocolVersion
+from ida_study.store.settings import Settings
 from ida_study.study.links import open_link_for, preview_links_for
 from ida_study.study.privacy import load_salt
 from ida_study.study.protocol import Protocol, load_protocol

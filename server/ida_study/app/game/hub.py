@@ -55,7 +55,7 @@ from ida_study.app.game.session import (
 )
 from ida_study.app.game.sim import TickReply, TickRequest
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.models import Block, Participant
+from ida_study.store.models import Block, Participant
 from ida_study.study.blockspec import BlockSpec
 
 if TYPE_CHECKING:

@@ -14,7 +14,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ida_study.app.models import Block, Episode, Step
+from ida_study.store.models import Block, Episode, Step
 from ida_study.study.blockspec import BlockSpec
 
 OBS_COLUMNS = ("obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left",
@@ -42,7 +42,7 @@ class _Collect:
 
 def _timing(session: Session, ep: Episode, n_steps: int) -> tuple[int, int]:
     """(steps per second, step limit) the episode ran under, from its participant's protocol."""
-    from ida_study.app.models import Participant
+    from ida_study.store.models import Participant
 
     try:
         from ida_study.study.journey import protocol_of

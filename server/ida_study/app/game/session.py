@@ -37,8 +37,8 @@ from ida_study.app.game.messages import PilotInput
 from ida_study.app.game.recovery import ABORTED, close_open_episodes
 from ida_study.app.game.sim import ResetIn, ResetOut, SimSpec, StepIn, StepOut
 from ida_study.app.game.writer import EpisodeHandle, GameWriter
-from ida_study.app.models import STEP_FIELDS, Block, Connection, DisplayStall, Episode
 from ida_study.envs import CHUNK_W, N_CHUNKS, H, W
+from ida_study.store.models import STEP_FIELDS, Block, Connection, DisplayStall, Episode
 from ida_study.study.blockspec import BlockSpec
 
 _KEYS = itertools.count(1)  # simulator keys: unique per GameSession of the process

@@ -23,8 +23,8 @@ from sqlalchemy import insert
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from ida_study.app.db import session_factory
-from ida_study.app.models import STEP_FIELDS, Step
+from ida_study.store.db import session_factory
+from ida_study.store.models import STEP_FIELDS, Step
 
 log = logging.getLogger("ida_study.game.writer")
 T = TypeVar("T")

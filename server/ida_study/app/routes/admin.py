@@ -44,7 +44,9 @@ from sqlalchemy import delete, func, select, update
 from starlette.background import BackgroundTask
 
 from ida_study.app.http import AUTH_ERRORS, RowId, get_row
-from ida_study.app.models import (
+from ida_study.app.routes.errors import ErrorOut, http_status
+from ida_study.export import ExportOptions, export_zip
+from ida_study.store.models import (
     AdminSession,
     Answer,
     Block,
@@ -54,8 +56,6 @@ from ida_study.app.models import (
     ProtocolVersion,
     Transition,
 )
-from ida_study.app.routes.errors import ErrorOut, http_status
-from ida_study.export import ExportOptions, export_zip
 from ida_study.study import journey
 from ida_study.study.assignment import Presence, as_utc, order_fill
 from ida_study.study.counterbalance import order_table

@@ -35,8 +35,8 @@ from ida_study.app.game.messages import (
     to_pilot_input,
 )
 from ida_study.app.http import AUTH_ERRORS, MAX_ROW_ID, RowId
-from ida_study.app.models import Participant
 from ida_study.app.routes.errors import ErrorOut
+from ida_study.store.models import Participant
 
 router = APIRouter()
 log = logging.getLogger("ida_study.game")
@@ -79,8 +79,8 @@ def game_status(request: Request) -> dict:
             responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no episode with this id"}})
 def episode_replay(episode_id: RowId, request: Request) -> JSONResponse:
     """The episode re-simulated from its seed and stored actions; ``matches`` checks the stored steps."""
-    from ida_study.app.db import session_factory
     from ida_study.app.game.replay import replay
+    from ida_study.store.db import session_factory
 
     if not 1 <= episode_id <= MAX_ROW_ID:
         return JSONResponse({"error": f"no episode with id {episode_id}"}, status_code=404)

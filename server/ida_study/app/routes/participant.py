@@ -32,9 +32,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from ida_study.app.db import begin_write
-from ida_study.app.models import Link, Participant, QualityEvent
 from ida_study.app.routes.errors import ErrorOut, http_status
+from ida_study.store.db import begin_write
+from ida_study.store.models import Link, Participant, QualityEvent
 from ida_study.study import journey
 from ida_study.study import questionnaire as qn
 from ida_study.study.assignment import assign
@@ -90,7 +90,7 @@ def _api_error(status: int, message: str, detail: dict | None = None) -> JSONRes
 
 def _participant(session: Session, token: str, lock: bool = False) -> Participant | None:
     """The participant with ``token``; ``lock``: for changing them, locked against other servers'
-    requests on one database (app.db.begin_write; a row lock on PostgreSQL)."""
+    requests on one database (store.db.begin_write; a row lock on PostgreSQL)."""
     stmt = select(Participant).where(Participant.token == token)
     if lock:
         begin_write(session)

@@ -1,4 +1,4 @@
-"""Alembic's environment for the study database (run by `ida_study.app.migrations`, never by hand).
+"""Alembic's environment for the study database (run by `ida_study.store.migrations`, never by hand).
 
 The caller hands over an open connection in ``config.attributes["connection"]``; the alembic
 command line works too (``alembic -x url=sqlite:///study.db ...`` with ``script_location`` set to
@@ -7,8 +7,8 @@ this folder), but ``ida-study db`` is the supported way.
 
 from alembic import context
 
-from ida_study.app import models  # noqa: F401  (registers the tables on Base.metadata)
-from ida_study.app.db import Base, make_engine
+from ida_study.store import models  # noqa: F401  (registers the tables on Base.metadata)
+from ida_study.store.db import Base, make_engine
 
 config = context.config
 

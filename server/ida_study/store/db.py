@@ -14,7 +14,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
 if TYPE_CHECKING:
-    from ida_study.app.migrations import SchemaChange
+    from ida_study.store.migrations import SchemaChange
 
 
 class Base(DeclarativeBase):
@@ -46,10 +46,10 @@ def init_db(engine: Engine) -> SchemaChange:
     """Create or upgrade the database's tables by the shipped migrations (never ``create_all``).
 
     Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or
-    one that is not a study database. See `ida_study.app.migrations.ensure_schema`.
+    one that is not a study database. See `ida_study.store.migrations.ensure_schema`.
     """
     # imported here: the migrations' env imports the models, which import this module (Base)
-    from ida_study.app.migrations import ensure_schema
+    from ida_study.store.migrations import ensure_schema
 
     return ensure_schema(engine)
 

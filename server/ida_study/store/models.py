@@ -25,7 +25,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
-from ida_study.app.db import Base
+from ida_study.store.db import Base
 
 
 def utcnow() -> datetime:
