@@ -11,11 +11,12 @@ import yaml
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from fastapi.testclient import TestClient
+from ida_study.app.main import install_study
 from ida_study.store.db import make_engine
 from ida_study.store.models import Block, Episode, Participant
 from ida_study.store.settings import Settings
 from ida_study.study import journey
-from ida_study.study.setup import StudyContext, install_study, open_study
+from ida_study.study.setup import StudyContext, open_study
 from sqlalchemy import select
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -263,7 +263,7 @@ def test_a_failing_decision_stops_assisted_sessions_only(tmp_path, controller):
 
 
 def test_a_flooding_client_is_rate_limited_and_others_keep_time(tmp_path, controller):
-    from ida_study.app.game.hub import MAX_MESSAGES_PER_S
+    from ida_study.app.game.connection import MAX_MESSAGES_PER_S
 
     settings = settings_for(tmp_path)
     (_a, token_a), (_b, token_b) = add_participants(settings.db, 2)
@@ -301,15 +301,15 @@ def test_a_disconnected_sessions_env_is_dropped_even_when_nothing_else_runs(tmp_
                 pass
         hub = app.state.hub
         deadline = time.monotonic() + 5
-        while (hub.sim.sim.sessions or hub._closes) and time.monotonic() < deadline:
+        while (hub.sim.sim.sessions or hub.scheduler.pending_closes) and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert hub.sim.sim.sessions == {} and hub._closes == {}
+        assert hub.sim.sim.sessions == {} and hub.scheduler.pending_closes == {}
 
 
 def test_the_input_check_socket_is_rate_limited_too(tmp_path, controller):
     import time
 
-    from ida_study.app.game.hub import MAX_MESSAGES_PER_S
+    from ida_study.app.game.connection import MAX_MESSAGES_PER_S
 
     settings = settings_for(tmp_path)
     (_pid, token), = add_participants(settings.db, 1)

@@ -191,7 +191,7 @@ def test_the_thread_simulator_sets_torchs_thread_count_on_its_own_thread():
 def test_tick_statistics_split_late_ticks_by_cause():
     """A late tick whose lane's previous request was answered after the tick was due counts as
     *lane busy*; one whose lane was free counts only as late (the event loop woke late)."""
-    from ida_study.app.game.hub import TickStats
+    from ida_study.app.game.scheduler import TickStats
 
     stats = TickStats()
     stats.tick(10.0, due_at=9.995, free_at=9.99, allowed=0.01, batch=25)  # 5 ms: on time

@@ -13,7 +13,7 @@ from datetime import UTC, datetime
 
 import httpx
 import pytest
-from ida_study.app.game.hub import OUTBOX_FRAME_LIMIT
+from ida_study.app.game.connection import OUTBOX_FRAME_LIMIT
 from ida_study.app.game.recovery import UNCLEAN_STOP
 from ida_study.store.models import Connection, Episode, Participant, Step
 from ida_study.study.assignment import as_utc

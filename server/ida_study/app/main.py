@@ -2,8 +2,11 @@
 
 `create_app(settings)` builds everything from the settings; its lifespan starts the game's writer
 thread, the simulator (the envs and the controller: expert + diffusion copilot, in the inference
-worker process by default) and the shared tick scheduler.
-Routers are included below, one line each.
+worker process by default) and the game hub (the shared tick scheduler and the connections).
+Every router of the app is included in this module and nowhere else (`install_study` and
+`create_app`, one line each; tests/test_layers.py checks it). The routes find the study, the
+database and the hub through FastAPI dependencies (app/deps.py), which read what this module puts
+on ``app.state``.
 """
 
 from __future__ import annotations
@@ -16,14 +19,16 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from ida_study.app import http
-from ida_study.app.game.hub import BlockSource, GameHub
+from ida_study.app.game.connection import BlockSource
+from ida_study.app.game.hub import GameHub
 from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.routes import game
+from ida_study.app.routes import admin, game, participant
 from ida_study.control import Controller, load_controller
 from ida_study.store.db import init_db, make_engine
 from ida_study.store.settings import Settings
+from ida_study.study.setup import StudyContext, open_study
 
 log = logging.getLogger("ida_study.app")
 
@@ -59,6 +64,17 @@ def open_simulation(settings: Settings, controller: Controller | Simulation | No
     except FileNotFoundError as exc:
         log.warning("no controller: %s. Only pilot-mode blocks can run.", exc)
         return simulation_for(settings, with_controller=False), True
+
+
+def install_study(app: FastAPI, study: StudyContext) -> None:
+    """Mount the participant and admin routes of ``study`` on ``app`` (with the security headers
+    and error answers of app/http.py); the routes' ``Study`` dependency finds it on ``app.state``."""
+    http.install(app)
+    app.state.study = study
+    if not hasattr(app.state, "engine"):
+        app.state.engine = study.engine
+    app.include_router(participant.router)
+    app.include_router(admin.router)
 
 
 def create_app(
@@ -105,8 +121,6 @@ def create_app(
     app.state.engine = engine
     app.state.schema = schema
     if study:
-        from ida_study.study.setup import install_study, open_study
-
         install_study(app, open_study(settings, engine))
     app.include_router(game.router)
     app.mount("/static", StaticFiles(directory=settings.web_dir), name="static")

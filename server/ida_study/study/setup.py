@@ -1,9 +1,10 @@
-"""Starting a study server: protocol version, admin token, open link, and the routers.
+"""Starting a study: protocol version, admin token, open link.
 
 `open_study(settings, engine)` loads and hashes the protocol file, stores it as a new
 ProtocolVersion when its bytes are new, makes sure the open link exists and the admin token is
-known. `install_study(app, study)` mounts the participant and admin routes on a FastAPI app and
-puts the StudyContext on ``app.state.study`` where the routes find it.
+known, and returns the `StudyContext` the routes use. Serving it is the app's business:
+`ida_study.app.main.install_study` mounts the participant and admin routes on it (this package
+imports nothing from ``ida_study.app``; docs/architecture.md).
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fastapi import FastAPI
 from sqlalchemy import select
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from ida_study.store.db import init_db, session_factory, transaction
 from ida_study.store.models import ProtocolVersion
 from ida_study.store.settings import Settings
-from ida_study.study.links import open_link_for, preview_links_for
+from ida_study.study.links import link_path, open_link_for, preview_links_for
 from ida_study.study.privacy import load_salt
 from ida_study.study.protocol import Protocol, load_protocol
 
@@ -141,8 +141,6 @@ def startup_message(study: StudyContext, base_url: str) -> str:
         link = open_link_for(session, version)
         preview = preview_links_for(session, version, study.protocol)[None]
         session.commit()
-        from ida_study.study.links import link_path
-
         open_path = link_path(link, study.protocol)
         preview_path = link_path(preview, study.protocol)
     lines = [
@@ -161,13 +159,3 @@ def startup_message(study: StudyContext, base_url: str) -> str:
         lines.append("admin token: from IDA_STUDY_ADMIN_TOKEN")
     return "\n".join(lines)
 
-
-def install_study(app: FastAPI, study: StudyContext) -> None:
-    """Mount the participant and admin routes and attach ``study`` to ``app.state``."""
-    from ida_study.app import http
-    from ida_study.app.routes import admin, participant
-
-    http.install(app)
-    app.state.study = study
-    app.include_router(participant.router)
-    app.include_router(admin.router)

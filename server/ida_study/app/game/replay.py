@@ -14,8 +14,11 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ida_study.store.models import Block, Episode, Step
+from ida_study.app.game.session import GameSession
+from ida_study.app.game.sim import Simulator, StepIn, TickRequest
+from ida_study.store.models import Block, Episode, Participant, Step
 from ida_study.study.blockspec import BlockSpec
+from ida_study.study.journey import protocol_of
 
 OBS_COLUMNS = ("obs_x", "obs_y", "obs_vx", "obs_vy", "obs_angle", "obs_angular_vel", "obs_leg_left",
                "obs_leg_right", "obs_goal")
@@ -42,11 +45,7 @@ class _Collect:
 
 def _timing(session: Session, ep: Episode, n_steps: int) -> tuple[int, int]:
     """(steps per second, step limit) the episode ran under, from its participant's protocol."""
-    from ida_study.store.models import Participant
-
     try:
-        from ida_study.study.journey import protocol_of
-
         protocol = protocol_of(session.get(Participant, ep.participant_id))
         return protocol.steps_per_second, max(protocol.step_limit, n_steps)
     except Exception:  # a database without a usable protocol snapshot: the game's defaults
@@ -55,9 +54,6 @@ def _timing(session: Session, ep: Episode, n_steps: int) -> tuple[int, int]:
 
 def replay(session: Session, episode_id: int, tolerance: float = 1e-4) -> Replay | None:
     """Re-simulate episode ``episode_id``; None if there is no such episode."""
-    from ida_study.app.game.session import GameSession
-    from ida_study.app.game.sim import Simulator, StepIn, TickRequest
-
     ep = session.get(Episode, episode_id)
     if ep is None:
         return None

@@ -33,6 +33,7 @@ import numpy as np
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
+from ida_study.app.game.lanes import lane_of, tick_offset
 from ida_study.app.game.messages import PilotInput
 from ida_study.app.game.recovery import ABORTED, close_open_episodes
 from ida_study.app.game.sim import ResetIn, ResetOut, SimSpec, StepIn, StepOut
@@ -105,7 +106,7 @@ class GameSession:
         self.phase = Phase.RESETTING
         self.phase_until = 0.0  # monotonic time the countdown / outcome display ends
         self.tick_no = 0  # next step is due at tick_no * period + offset (a grid shared by equal rates)
-        self.lane = 0  # the simulator worker this session's env lives on (see GameHub.lanes)
+        self.lane = 0  # the simulator worker this session's env lives on (app/game/lanes.py)
         self.offset = 0.0  # its lane's phase on the tick grid
         self.input = PilotInput(seq=-1, client_ts=float("nan"), main=-1.0, side=0.0)  # engines off
         self.episode: EpisodeHandle | None = None
@@ -186,11 +187,11 @@ class GameSession:
         )
         self.send(json.loads(out.frame_json))
 
-    def set_lane(self, lane: int, lanes: int) -> None:
-        """Put the session on simulator worker ``lane`` of ``lanes``; its ticks are offset by
-        lane / lanes of a period, so the lanes' ticks interleave instead of landing together."""
-        self.lane = lane
-        self.offset = self.period * lane / lanes
+    def set_lanes(self, lanes: int) -> None:
+        """Put the session on its simulator worker of ``lanes`` and offset its tick grid for that
+        lane, as app/game/lanes.py says (the lanes' ticks interleave instead of landing together)."""
+        self.lane = lane_of(self.key, lanes)
+        self.offset = tick_offset(self.lane, lanes, self.period)
 
     def begin_playing(self, now: float) -> None:
         self.phase = Phase.PLAYING

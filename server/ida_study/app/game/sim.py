@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 import torch
 
+from ida_study.app.game.lanes import lane_of
 from ida_study.control import load_controller, torch_seed
 from ida_study.envs import GoalLunarLander
 from ida_study.inference import InferenceError, WorkerProcess
@@ -330,25 +331,25 @@ class ShardedSimulation:
 
     @property
     def lanes(self) -> int:
-        """Independent workers: the hub keeps one request in flight per lane (lane = key % lanes)."""
+        """Independent workers: the hub keeps one request in flight per lane (app/game/lanes.py)."""
         return len(self.shards)
 
     async def run(self, req: TickRequest, rng: np.random.Generator) -> TickReply:
         n = len(self.shards)
         parts = [TickRequest() for _ in range(n)]
         for r in req.resets:
-            parts[r.key % n].resets.append(r)
+            parts[lane_of(r.key, n)].resets.append(r)
         for st in req.steps:
-            parts[st.key % n].steps.append(st)
+            parts[lane_of(st.key, n)].steps.append(st)
         for key in req.closes:
-            parts[key % n].closes.append(key)
+            parts[lane_of(key, n)].closes.append(key)
         busy = [i for i, p in enumerate(parts) if p.resets or p.steps or p.closes]
         replies = dict(zip(busy, await asyncio.gather(*(self.shards[i].run(parts[i], rng) for i in busy)),
                            strict=True))
         resets_it = {i: iter(r.resets) for i, r in replies.items()}
         steps_it = {i: iter(r.steps) for i, r in replies.items()}
-        return TickReply(resets=[next(resets_it[r.key % n]) for r in req.resets],
-                         steps=[next(steps_it[st.key % n]) for st in req.steps],
+        return TickReply(resets=[next(resets_it[lane_of(r.key, n)]) for r in req.resets],
+                         steps=[next(steps_it[lane_of(st.key, n)]) for st in req.steps],
                          decide_s=max((r.decide_s for r in replies.values()), default=0.0),
                          wall_s=max((r.wall_s for r in replies.values()), default=0.0),
                          cpu_s=max((r.cpu_s for r in replies.values()), default=0.0))

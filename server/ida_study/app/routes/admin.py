@@ -43,9 +43,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import delete, func, select, update
 from starlette.background import BackgroundTask
 
+from ida_study.app.deps import DbSession, OptionalHub, Study
+from ida_study.app.game.hub import game_writes_settled
 from ida_study.app.http import AUTH_ERRORS, RowId, get_row
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import ExportOptions, export_zip
+from ida_study.quality import participant_quality
 from ida_study.store.models import (
     AdminSession,
     Answer,
@@ -60,24 +63,21 @@ from ida_study.study import journey
 from ida_study.study.assignment import Presence, as_utc, order_fill
 from ida_study.study.counterbalance import order_table
 from ida_study.study.links import create_single_links, link_path, open_link_for, preview_links_for
+from ida_study.study.privacy import delete_participant_data
 from ida_study.study.setup import StudyContext
 
 router = APIRouter()
 COOKIE = "ida_admin"  # holds a random session id (AdminSession), never the token
 
 
-def _study(request: Request) -> StudyContext:
-    return request.app.state.study
-
-
 def _hash(session_id: str) -> str:
     return hashlib.sha256(session_id.encode()).hexdigest()
 
 
-def _session_valid(request: Request, session_id: str) -> bool:
+def _session_valid(study: StudyContext, session_id: str) -> bool:
     if len(session_id) > 200:
         return False
-    with _study(request).sessions() as session:
+    with study.sessions() as session:
         row = session.scalars(select(AdminSession).where(AdminSession.id_hash == _hash(session_id))).first()
         return (row is not None and row.revoked_at is None
                 and as_utc(row.expires_at) > datetime.now(UTC))
@@ -104,29 +104,29 @@ def same_origin(request: Request) -> bool | None:
     return None
 
 
-def _check(request: Request) -> int:
+def _check(request: Request, study: StudyContext) -> int:
     """200 if the request carries the admin token or a live dashboard session, 401 if it carries
     no credentials, 403 if wrong or expired ones, or a cookie-authenticated change (POST) that does
     not come from this server's own pages (Origin/Referer: cross-site request forgery)."""
     auth = request.headers.get("authorization", "")
     if auth.lower().startswith("bearer "):
         given = auth[7:].strip()
-        expected = _study(request).admin_token
+        expected = study.admin_token
         ok = hmac.compare_digest(given.encode(), expected.encode())
         return 200 if ok and (request.method in ("GET", "HEAD") or same_origin(request) is not False) else 403
     session_id = request.cookies.get(COOKIE)
     if not session_id:
         return 401
-    if not _session_valid(request, session_id):
+    if not _session_valid(study, session_id):
         return 403
     if request.method not in ("GET", "HEAD") and same_origin(request) is not True:
         return 403  # a cookie rides along with any site's request: the browser must say it is ours
     return 200
 
 
-def require_admin(request: Request) -> None:
+def require_admin(request: Request, study: Study) -> None:
     """Dependency of every admin API route."""
-    status = _check(request)
+    status = _check(request, study)
     if status == 401:
         raise HTTPException(401, "admin token required (Authorization: Bearer <token>)", headers={"WWW-Authenticate": "Bearer"})
     if status == 403:
@@ -148,13 +148,13 @@ def _login_page(status: int, message: str) -> HTMLResponse:
 
 
 @router.get("/admin", include_in_schema=False)
-def dashboard(request: Request) -> Response:
-    status = _check(request)
+def dashboard(request: Request, study: Study) -> Response:
+    status = _check(request, study)
     if status == 401:
         return _login_page(401, "Sign in with the admin token.")
     if status == 403:
         return _login_page(403, "That sign-in is not valid (wrong token, expired or signed out). Sign in again.")
-    return FileResponse(_study(request).settings.web_dir / "admin.html", headers={"Cache-Control": "no-store"})
+    return FileResponse(study.settings.web_dir / "admin.html", headers={"Cache-Control": "no-store"})
 
 
 @router.get("/admin/login", include_in_schema=False)
@@ -167,14 +167,13 @@ def login_get(request: Request) -> Response:
 
 
 @router.post("/admin/login", include_in_schema=False)
-async def login_post(request: Request) -> Response:
+async def login_post(request: Request, study: Study) -> Response:
     """Form field ``token`` → a new server-side session (random id in an HttpOnly, SameSite=Strict
     cookie, Secure behind https) → 303 to /admin."""
     if same_origin(request) is False:
         return _login_page(403, "Sign-in refused: the form was sent from another site.")
     form = parse_qs((await request.body()).decode("utf-8", "replace"))
     token = (form.get("token") or [""])[0].strip()
-    study = _study(request)
     if not token or not hmac.compare_digest(token.encode(), study.admin_token.encode()):
         return _login_page(403, "That admin token is not valid.")
     session_id = secrets.token_urlsafe(32)
@@ -191,13 +190,13 @@ async def login_post(request: Request) -> Response:
 
 
 @router.post("/admin/logout", include_in_schema=False)
-def logout(request: Request) -> Response:
+def logout(request: Request, study: Study) -> Response:
     """End the dashboard session (revoked on the server: the cookie no longer works anywhere)."""
     if same_origin(request) is False:
         return _login_page(403, "Sign-out refused: the form was sent from another site.")
     session_id = request.cookies.get(COOKIE)
     if session_id and len(session_id) <= 200:
-        with _study(request).sessions() as session, session.begin():
+        with study.sessions() as session, session.begin():
             session.execute(update(AdminSession).where(AdminSession.id_hash == _hash(session_id),
                                                        AdminSession.revoked_at.is_(None))
                             .values(revoked_at=datetime.now(UTC)))
@@ -270,8 +269,6 @@ def participant_flags(session, participants: list[Participant]) -> dict[int, lis
     """Data-quality flags for the dashboard, per participant: attention checks failed, tab hidden or
     window unfocused during test episodes, test episodes without input, slow round trips (p95 over
     150 ms), the device refused, withdrawn. The thresholds are the ones docs/analysis.md suggests."""
-    from ida_study.quality import participant_quality
-
     out: dict[int, list[str]] = defaultdict(list)
     if not participants:
         return out
@@ -297,9 +294,8 @@ def participant_flags(session, participants: list[Participant]) -> dict[int, lis
 
 
 @router.get("/api/admin/overview", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
-def overview(request: Request) -> JSONResponse:
+def overview(request: Request, study: Study) -> JSONResponse:
     """Everything the dashboard shows, in one poll."""
-    study = _study(request)
     base = str(request.base_url).rstrip("/")
     now = datetime.now(UTC)
     with study.sessions() as session:
@@ -362,9 +358,8 @@ def overview(request: Request) -> JSONResponse:
 
 @router.get("/api/admin/participants/{participant_id}", dependencies=[Depends(require_admin)],
             responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"}})
-def participant_detail(participant_id: RowId, request: Request) -> JSONResponse:
+def participant_detail(participant_id: RowId, request: Request, study: Study) -> JSONResponse:
     """One participant's whole record: transitions, blocks, episodes and answers."""
-    study = _study(request)
     with study.sessions() as session:
         p = get_row(session, Participant, participant_id)
         if p is None:
@@ -396,14 +391,13 @@ def participant_detail(participant_id: RowId, request: Request) -> JSONResponse:
 
 @router.get("/api/admin/versions/{version_id}", dependencies=[Depends(require_admin)],
             responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no protocol version with this id"}})
-def version_snapshot(version_id: RowId, request: Request) -> JSONResponse:
+def version_snapshot(version_id: RowId, session: DbSession) -> JSONResponse:
     """One protocol version with its full text, exactly as participants enrolled under it got it."""
-    with _study(request).sessions() as session:
-        v = get_row(session, ProtocolVersion, version_id)
-        if v is None:
-            return JSONResponse({"error": f"no protocol version with id {version_id}"}, status_code=404)
-        return JSONResponse({"id": v.id, "name": v.name, "version": v.version, "content_hash": v.content_hash,
-                             "source_path": v.source_path, "created_at": _iso(v.created_at), "snapshot": v.snapshot})
+    v = get_row(session, ProtocolVersion, version_id)
+    if v is None:
+        return JSONResponse({"error": f"no protocol version with id {version_id}"}, status_code=404)
+    return JSONResponse({"id": v.id, "name": v.name, "version": v.version, "content_hash": v.content_hash,
+                         "source_path": v.source_path, "created_at": _iso(v.created_at), "snapshot": v.snapshot})
 
 
 class ExcludeIn(BaseModel):
@@ -421,9 +415,8 @@ class LinksIn(BaseModel):
              responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"},
                         409: {"model": ErrorOut, "description": "already excluded"},
                         422: {"model": ErrorOut, "description": "no reason given, or an invalid body"}})
-def exclude(participant_id: RowId, body: ExcludeIn, request: Request) -> JSONResponse:
+def exclude(participant_id: RowId, body: ExcludeIn, request: Request, study: Study) -> JSONResponse:
     """Exclude a participant (any state, also after completion) with a reason."""
-    study = _study(request)
     with study.sessions() as session:
         p = get_row(session, Participant, participant_id)
         if p is None:
@@ -452,10 +445,9 @@ class DeleteIn(BaseModel):
              responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"},
                         409: {"model": ErrorOut, "description": "a preview participant cannot become real"},
                         422: {"model": ErrorOut, "description": "an invalid body"}})
-def mark_test(participant_id: RowId, body: TestIn, request: Request) -> JSONResponse:
+def mark_test(participant_id: RowId, body: TestIn, request: Request, study: Study) -> JSONResponse:
     """Mark a participant as a test (kind "admin"; left out of analysis, export and the balance) or
     as real again (a preview stays a preview: it never had a balanced order)."""
-    study = _study(request)
     with study.sessions() as session:
         p = get_row(session, Participant, participant_id)
         if p is None:
@@ -476,15 +468,11 @@ def mark_test(participant_id: RowId, body: TestIn, request: Request) -> JSONResp
              responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no participant with this id"},
                         409: {"model": ErrorOut, "description": "deleted already, or their game is still writing"},
                         422: {"model": ErrorOut, "description": "confirm is not true, or an invalid body"}})
-def delete_data(participant_id: RowId, body: DeleteIn, request: Request) -> JSONResponse:
+def delete_data(participant_id: RowId, body: DeleteIn, study: Study, hub: OptionalHub) -> JSONResponse:
     """Delete one participant's data (e.g. at their request by email): every row they produced and
     their ids; a stripped row (status deleted) and an audit row without personal data remain."""
-    from ida_study.app.routes.participant import game_writes_settled
-    from ida_study.study.privacy import delete_participant_data
-
     if not body.confirm:
         return JSONResponse({"error": "confirm must be true to delete a participant's data"}, status_code=422)
-    study = _study(request)
     with study.sessions() as session:
         p = get_row(session, Participant, participant_id)
         if p is None:
@@ -495,7 +483,7 @@ def delete_data(participant_id: RowId, body: DeleteIn, request: Request) -> JSON
         if p.status == "deleted":
             return JSONResponse({"error": f"participant {participant_id}'s data is deleted already", "kind": "conflict"},
                                 status_code=409)
-        busy = game_writes_settled(request, p.id)
+        busy = game_writes_settled(hub, p.id)
         if busy is not None:
             return JSONResponse({"error": busy, "kind": "not_now"}, status_code=409)
         rows = delete_participant_data(session, p, by="admin", reason="admin request")
@@ -505,9 +493,8 @@ def delete_data(participant_id: RowId, body: DeleteIn, request: Request) -> JSON
 
 @router.post("/api/admin/links", dependencies=[Depends(require_admin)],
              responses={**AUTH_ERRORS, 422: {"model": ErrorOut, "description": "an invalid body"}})
-def new_links(body: LinksIn, request: Request) -> JSONResponse:
+def new_links(body: LinksIn, request: Request, study: Study) -> JSONResponse:
     """``n`` new single-use links (with an optional note)."""
-    study = _study(request)
     base = str(request.base_url).rstrip("/")
     with study.sessions() as session:
         links = create_single_links(session, study.current_version(session), body.n, body.note)
@@ -519,8 +506,7 @@ def new_links(body: LinksIn, request: Request) -> JSONResponse:
 @router.get("/api/admin/export.zip", dependencies=[Depends(require_admin)],
             responses={**AUTH_ERRORS, 200: {"content": {"application/zip": {}}, "description": "the zip file"}},
             response_class=FileResponse)
-def download_export(request: Request) -> Response:
-    study = _study(request)
+def download_export(request: Request, study: Study) -> Response:
     tmp = FilePath(tempfile.mkdtemp(prefix="ida-export-"))
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     path = tmp / f"ida-study-export-{stamp}.zip"

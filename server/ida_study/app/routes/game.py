@@ -15,11 +15,12 @@ import json
 import logging
 import time
 
-from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 from sqlalchemy import select
 
-from ida_study.app.game.hub import (
+from ida_study.app.deps import DbSession, Hub
+from ida_study.app.game.connection import (
     CLOSE_POLICY,
     CLOSE_UNKNOWN_TOKEN,
     MAX_BAD_MESSAGES,
@@ -34,7 +35,9 @@ from ida_study.app.game.messages import (
     parse_client_message,
     to_pilot_input,
 )
+from ida_study.app.game.replay import replay
 from ida_study.app.http import AUTH_ERRORS, MAX_ROW_ID, RowId
+from ida_study.app.routes.admin import require_admin  # the study's admin check, one definition
 from ida_study.app.routes.errors import ErrorOut
 from ida_study.store.models import Participant
 
@@ -42,16 +45,9 @@ router = APIRouter()
 log = logging.getLogger("ida_study.game")
 
 
-def _require_admin(request: Request) -> None:
-    from ida_study.app.routes.admin import require_admin  # the study's admin check, one definition
-
-    require_admin(request)
-
-
-@router.get("/api/admin/game", dependencies=[Depends(_require_admin)], responses=AUTH_ERRORS)
-def game_status(request: Request) -> dict:
+@router.get("/api/admin/game", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
+def game_status(hub: Hub) -> dict:
     """Who is playing now (participant id, block, episode, step) and whether the ticks keep time."""
-    hub = request.app.state.hub
     now = time.monotonic()
     sessions = [
         {
@@ -75,32 +71,27 @@ def game_status(request: Request) -> dict:
         "rows_written": hub.writer.rows_written, "errors": hub.writer.errors}, "server_monotonic_s": now}
 
 
-@router.get("/api/admin/episodes/{episode_id}/replay", dependencies=[Depends(_require_admin)],
+@router.get("/api/admin/episodes/{episode_id}/replay", dependencies=[Depends(require_admin)],
             responses={**AUTH_ERRORS, 404: {"model": ErrorOut, "description": "no episode with this id"}})
-def episode_replay(episode_id: RowId, request: Request) -> JSONResponse:
+def episode_replay(episode_id: RowId, session: DbSession) -> JSONResponse:
     """The episode re-simulated from its seed and stored actions; ``matches`` checks the stored steps."""
-    from ida_study.app.game.replay import replay
-    from ida_study.store.db import session_factory
-
     if not 1 <= episode_id <= MAX_ROW_ID:
         return JSONResponse({"error": f"no episode with id {episode_id}"}, status_code=404)
-    with session_factory(request.app.state.engine)() as session:
-        result = replay(session, episode_id)
+    result = replay(session, episode_id)
     if result is None:
         return JSONResponse({"error": f"no episode with id {episode_id}"}, status_code=404)
     return JSONResponse(result.as_dict())
 
 
 @router.websocket("/ws/game/{participant_token}")
-async def game_socket(websocket: WebSocket, participant_token: str) -> None:
-    await websocket.app.state.hub.serve(websocket, participant_token)
+async def game_socket(websocket: WebSocket, participant_token: str, hub: Hub) -> None:
+    await hub.serve(websocket, participant_token)
 
 
 @router.websocket("/ws/input-check/{participant_token}")
-async def input_check_socket(websocket: WebSocket, participant_token: str) -> None:
+async def input_check_socket(websocket: WebSocket, participant_token: str, hub: Hub) -> None:
     """Answer every input with ``{"type": "input_echo", seq, t, main, side, server_t}`` as applied."""
     await websocket.accept()
-    hub = websocket.app.state.hub
 
     def known(session) -> bool:
         stmt = select(Participant.id).where(Participant.token == participant_token)

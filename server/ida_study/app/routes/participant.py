@@ -20,7 +20,6 @@ Unknown tokens get a plain HTML page with 404 (JSON {"error": ...} under /api).
 from __future__ import annotations
 
 import html
-import threading
 from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any
 
@@ -32,8 +31,17 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from ida_study.app.deps import (
+    DbSession,
+    OptionalHub,
+    ParticipantByToken,
+    ParticipantForChange,
+    Study,
+    UnknownParticipant,
+    find_participant,
+)
+from ida_study.app.game.hub import game_writes_settled
 from ida_study.app.routes.errors import ErrorOut, http_status
-from ida_study.store.db import begin_write
 from ida_study.store.models import Link, Participant, QualityEvent
 from ida_study.study import journey
 from ida_study.study import questionnaire as qn
@@ -41,7 +49,6 @@ from ida_study.study.assignment import assign
 from ida_study.study.device import DeviceReport
 from ida_study.study.links import TEST_PARAM, Visit, enrol
 from ida_study.study.privacy import real_id
-from ida_study.study.setup import StudyContext
 
 
 class _ParticipantRoute(APIRoute):
@@ -61,16 +68,14 @@ class _ParticipantRoute(APIRoute):
                     problems.append(f"{'.'.join(loc) or 'body'}: {e['msg']}")
                 return _api_error(422, "invalid request body: " + "; ".join(problems),
                                   {"kind": journey.ErrorKind.INVALID})
+            except UnknownParticipant as exc:  # from the ParticipantByToken / ParticipantForChange dependencies
+                return _api_error(404, str(exc))
 
         return route
 
 
 router = APIRouter(route_class=_ParticipantRoute)
 COOKIE_PREFIX = "ida_p_"  # remembers an anonymous visitor of an open link, per link
-
-
-def _study(request: Request) -> StudyContext:
-    return request.app.state.study
 
 
 def html_page(status: int, title: str, message: str) -> HTMLResponse:
@@ -88,20 +93,9 @@ def _api_error(status: int, message: str, detail: dict | None = None) -> JSONRes
     return JSONResponse({"error": message, **(detail or {})}, status_code=status)
 
 
-def _participant(session: Session, token: str, lock: bool = False) -> Participant | None:
-    """The participant with ``token``; ``lock``: for changing them, locked against other servers'
-    requests on one database (store.db.begin_write; a row lock on PostgreSQL)."""
-    stmt = select(Participant).where(Participant.token == token)
-    if lock:
-        begin_write(session)
-        stmt = stmt.with_for_update()
-    return session.scalars(stmt).first()
-
-
 @router.get("/s/{link_token}", include_in_schema=False)
-def open_link(link_token: str, request: Request) -> Response:
+def open_link(link_token: str, request: Request, study: Study) -> Response:
     """Enrol through a link (or find the participant it already enrolled) and go to the study page."""
-    study = _study(request)
     with study.sessions() as session:
         link = session.scalars(select(Link).where(Link.token == link_token)).first()
         if link is None:
@@ -118,7 +112,7 @@ def open_link(link_token: str, request: Request) -> Response:
         cookie_name = COOKIE_PREFIX + link.token[:16]
         if anonymous:
             remembered = request.cookies.get(cookie_name)
-            if remembered and (p := _participant(session, remembered)) is not None:
+            if remembered and (p := find_participant(session, remembered)) is not None:
                 return RedirectResponse(f"/p/{p.token}", status_code=303)
         try:
             with study.assign_lock:
@@ -137,12 +131,10 @@ def open_link(link_token: str, request: Request) -> Response:
 
 
 @router.get("/p/{token}", include_in_schema=False)
-def study_page(token: str, request: Request) -> Response:
+def study_page(token: str, study: Study, session: DbSession) -> Response:
     """The single-page study client; it reads its state from the API."""
-    study = _study(request)
-    with study.sessions() as session:
-        if _participant(session, token) is None:
-            return html_page(404, "Session not found", "This study session does not exist. Please use the link you were given.")
+    if find_participant(session, token) is None:
+        return html_page(404, "Session not found", "This study session does not exist. Please use the link you were given.")
     return FileResponse(study.settings.web_dir / "index.html", headers={"Cache-Control": "no-store"})
 
 
@@ -150,66 +142,53 @@ def _touch(p: Participant) -> None:
     p.last_seen_at = datetime.now(UTC)
 
 
-def _with_participant(request: Request, token: str, action) -> JSONResponse:
-    """Run ``action(session, participant)`` in one transaction; answer with the new state view."""
-    study = _study(request)
-    if len(token) > 100:
-        return _api_error(404, "no participant with this token")
-    with study.participant_lock(token), study.sessions() as session:
-        p = _participant(session, token, lock=True)
-        if p is None:
-            return _api_error(404, f"no participant with token {token!r}")
-        journey.resume(session, p)
-        if journey.check_expiry(session, p):
-            session.commit()
-        try:
-            extra = action(session, p)
-        except journey.JourneyError as exc:
-            session.rollback()
-            p = _participant(session, token)
-            assert p is not None
-            return _api_error(http_status(exc.kind), exc.message,
-                              {"kind": exc.kind, **exc.detail, "view": journey.state_view(session, p)})
-        if p.state not in journey.TERMINAL or p.status == "completed":
-            _touch(p)
-        session.commit()  # the answer is confirmed only after this returns
-        body = {"ok": True, **(extra or {}), "view": journey.state_view(session, p)}
-        return JSONResponse(body)
+def _with_participant(target: tuple[Session, Participant], action) -> JSONResponse:
+    """Run ``action(session, participant)`` in one transaction on the participant a
+    `ParticipantForChange` dependency locked; answer with the new state view."""
+    session, p = target
+    token = p.token
+    journey.resume(session, p)
+    if journey.check_expiry(session, p):
+        session.commit()
+    try:
+        extra = action(session, p)
+    except journey.JourneyError as exc:
+        session.rollback()
+        p = find_participant(session, token)
+        assert p is not None
+        return _api_error(http_status(exc.kind), exc.message,
+                          {"kind": exc.kind, **exc.detail, "view": journey.state_view(session, p)})
+    if p.state not in journey.TERMINAL or p.status == "completed":
+        _touch(p)
+    session.commit()  # the answer is confirmed only after this returns
+    body = {"ok": True, **(extra or {}), "view": journey.state_view(session, p)}
+    return JSONResponse(body)
 
 
 @router.get("/api/p/{token}/state", responses={404: {"model": ErrorOut}})
-def get_state(token: str, request: Request) -> JSONResponse:
+def get_state(p: ParticipantByToken, session: DbSession) -> JSONResponse:
     """The participant's current page and what to show on it (docs/api.md)."""
-    study = _study(request)
-    with study.sessions() as session:
-        p = _participant(session, token)
-        if p is None:
-            return _api_error(404, f"no participant with token {token!r}")
-        resumed = journey.resume(session, p)
-        resumed = journey.check_expiry(session, p) or resumed
-        view = journey.state_view(session, p)
-        if p.status == "active":
-            _touch(p)
-            session.commit()
-        elif resumed:
-            session.commit()
-        return JSONResponse(view, headers={"Cache-Control": "no-store"})
+    resumed = journey.resume(session, p)
+    resumed = journey.check_expiry(session, p) or resumed
+    view = journey.state_view(session, p)
+    if p.status == "active":
+        _touch(p)
+        session.commit()
+    elif resumed:
+        session.commit()
+    return JSONResponse(view, headers={"Cache-Control": "no-store"})
 
 
 @router.post("/api/p/{token}/heartbeat", responses={404: {"model": ErrorOut}})
-def heartbeat(token: str, request: Request) -> JSONResponse:
+def heartbeat(target: ParticipantForChange) -> JSONResponse:
     """The open page says the participant is still there (every minute), so balanced assignment
     keeps counting them; a closed tab stops it, and they are released after the stale timeout."""
-    study = _study(request)
-    with study.participant_lock(token), study.sessions() as session:
-        p = _participant(session, token)
-        if p is None:
-            return _api_error(404, f"no participant with token {token!r}")
-        journey.resume(session, p)
-        if p.status == "active":
-            _touch(p)
-        session.commit()
-        return JSONResponse({"ok": True, "state": p.state, "status": p.status})
+    session, p = target
+    journey.resume(session, p)
+    if p.status == "active":
+        _touch(p)
+    session.commit()
+    return JSONResponse({"ok": True, "state": p.state, "status": p.status})
 
 
 class ConsentIn(BaseModel):
@@ -267,35 +246,35 @@ ERRORS = {404: {"model": ErrorOut, "description": "no participant with this toke
 # Handlers are plain functions: FastAPI runs them on its thread pool, so database work never
 # blocks the event loop that runs the game's ticks.
 @router.post("/api/p/{token}/consent", response_model=ViewOut, responses=ERRORS)
-def post_consent(token: str, body: ConsentIn, request: Request) -> JSONResponse:
+def post_consent(body: ConsentIn, target: ParticipantForChange) -> JSONResponse:
     """Consent given (to the next page) or refused (declined: only the refusal is kept)."""
-    return _with_participant(request, token, lambda s, p: journey.consent(s, p, body.agree, body.page))
+    return _with_participant(target, lambda s, p: journey.consent(s, p, body.agree, body.page))
 
 
 @router.post("/api/p/{token}/advance", response_model=ViewOut, responses=ERRORS)
-def post_advance(token: str, body: AdvanceIn, request: Request) -> JSONResponse:
+def post_advance(body: AdvanceIn, target: ParticipantForChange) -> JSONResponse:
     """Continue from a text page or the input check, or report a text page's timeout."""
     detail = body.detail.model_dump(exclude_none=True) if body.detail is not None else None
     return _with_participant(
-        request, token, lambda s, p: journey.advance(s, p, body.page, detail, body.timeout_happened))
+        target, lambda s, p: journey.advance(s, p, body.page, detail, body.timeout_happened))
 
 
 @router.post("/api/p/{token}/answers", response_model=ViewOut, responses=ERRORS)
-def post_answers(token: str, body: AnswersIn, request: Request) -> JSONResponse:
+def post_answers(body: AnswersIn, target: ParticipantForChange) -> JSONResponse:
     """Submit a questionnaire page's answers (all of them at once), then go to the next page."""
     return _with_participant(
-        request, token, lambda s, p: journey.submit_answers(s, p, body.page, body.answers, body.timeout_happened))
+        target, lambda s, p: journey.submit_answers(s, p, body.page, body.answers, body.timeout_happened))
 
 
 @router.put("/api/p/{token}/draft", response_model=ViewOut, responses=ERRORS)
-def put_draft(token: str, body: DraftIn, request: Request) -> JSONResponse:
+def put_draft(body: DraftIn, target: ParticipantForChange) -> JSONResponse:
     """Keep the answers typed on a questionnaire page so far: a reload (or another device) gets them back."""
 
     def action(session: Session, p: Participant) -> dict:
         journey.save_draft(session, p, body.page, body.answers)
         return {}
 
-    return _with_participant(request, token, action)
+    return _with_participant(target, action)
 
 
 class DeviceIn(DeviceReport):
@@ -303,10 +282,9 @@ class DeviceIn(DeviceReport):
 
 
 @router.post("/api/p/{token}/device", response_model=ViewOut, responses=ERRORS)
-def post_device(token: str, body: DeviceIn, request: Request) -> JSONResponse:
+def post_device(body: DeviceIn, target: ParticipantForChange, study: Study) -> JSONResponse:
     """The device gate before consent: a refused device ends in screened_out (with the reason; no
     order slot); a window too small may be enlarged and checked again."""
-    study = _study(request)
 
     def reassign(session: Session, p: Participant) -> None:
         a = assign(session, journey.protocol_of(p), study.settings.stale_after_s, test=p.test_kind is not None)
@@ -317,22 +295,7 @@ def post_device(token: str, body: DeviceIn, request: Request) -> JSONResponse:
         return {"device_ok": ok}
 
     with study.assign_lock:  # a reinstated participant is assigned afresh
-        return _with_participant(request, token, action)
-
-
-def game_writes_settled(request: Request, participant_id: int, timeout_s: float = 30.0) -> str | None:
-    """Before deleting a participant's data: None once their game is disconnected and every game
-    write queued before now is done (a barrier job on the game's writer thread), else why not."""
-    hub = getattr(request.app.state, "hub", None)
-    if hub is None:
-        return None
-    if participant_id in hub.clients:
-        return "the game is still open; it is being closed, please try again in a moment"
-    done = threading.Event()
-    hub.writer.submit(lambda _session: None, lambda _result, _error: done.set())
-    if not done.wait(timeout_s):
-        return "the game's database writes are slow right now; please try again in a moment"
-    return None
+        return _with_participant(target, action)
 
 
 class WithdrawIn(BaseModel):
@@ -341,19 +304,19 @@ class WithdrawIn(BaseModel):
 
 
 @router.post("/api/p/{token}/withdraw", response_model=ViewOut, responses=ERRORS)
-def post_withdraw(token: str, body: WithdrawIn, request: Request) -> JSONResponse:
+def post_withdraw(body: WithdrawIn, target: ParticipantForChange, hub: OptionalHub) -> JSONResponse:
     """Withdraw from the study, from any page: the protocol's ``withdrawal`` says whether the data is
     deleted (an audit row without personal data remains) or kept and flagged."""
     if not body.confirm:
         return _api_error(422, "confirm must be true to withdraw", {"kind": journey.ErrorKind.INVALID})
 
     def action(session: Session, p: Participant) -> dict:
-        busy = game_writes_settled(request, p.id)
+        busy = game_writes_settled(hub, p.id)
         if busy is not None:
             raise journey.JourneyError(journey.ErrorKind.NOT_NOW, busy, {"retry": True})
         return {"data": journey.withdraw(session, p)}
 
-    return _with_participant(request, token, action)
+    return _with_participant(target, action)
 
 
 # Per participant: a two-hour study pings 1,440 times; a page that sends far more is not ours.
@@ -378,29 +341,26 @@ class QualityIn(BaseModel):
 
 
 @router.post("/api/p/{token}/quality", responses={404: {"model": ErrorOut}})
-def post_quality(token: str, body: QualityIn, request: Request) -> JSONResponse:
+def post_quality(body: QualityIn, target: ParticipantForChange) -> JSONResponse:
     """Store data-quality signals (docs/export.md: quality_events); ignored once the study has ended."""
-    study = _study(request)
     now = datetime.now(UTC)
-    with study.participant_lock(token), study.sessions() as session:
-        p = _participant(session, token)
-        if p is None:
-            return _api_error(404, f"no participant with token {token!r}")
-        if p.state in journey.TERMINAL and p.state != journey.COMPLETED:
-            return JSONResponse({"ok": True, "stored": 0})
-        have = session.scalar(select(func.count()).select_from(QualityEvent).where(QualityEvent.participant_id == p.id))
-        if (have or 0) >= MAX_QUALITY_EVENTS:
-            return JSONResponse({"ok": True, "stored": 0, "note": f"at most {MAX_QUALITY_EVENTS} signals are kept"})
-        rows = []
-        for span in body.spans:
-            ended = now - timedelta(milliseconds=span.ended_ms_ago)
-            rows.append(QualityEvent(participant_id=p.id, kind=span.kind, page_index=p.page_index,
-                                     started_at=ended - timedelta(seconds=span.seconds), ended_at=ended))
-        rows += [QualityEvent(participant_id=p.id, kind="rtt", page_index=p.page_index, started_at=now, value_ms=v)
-                 for v in body.rtt_ms]
-        if body.clock_offset_ms is not None:
-            rows.append(QualityEvent(participant_id=p.id, kind="clock_offset", page_index=p.page_index,
-                                     started_at=now, value_ms=body.clock_offset_ms))
-        session.add_all(rows)
-        session.commit()
-        return JSONResponse({"ok": True, "stored": len(rows)})
+    session, p = target
+    if p.state in journey.TERMINAL and p.state != journey.COMPLETED:
+        return JSONResponse({"ok": True, "stored": 0})
+    have = session.scalar(select(func.count()).select_from(QualityEvent).where(QualityEvent.participant_id == p.id))
+    if (have or 0) >= MAX_QUALITY_EVENTS:
+        return JSONResponse({"ok": True, "stored": 0, "note": f"at most {MAX_QUALITY_EVENTS} signals are kept"})
+    rows = []
+    for span in body.spans:
+        ended = now - timedelta(milliseconds=span.ended_ms_ago)
+        rows.append(QualityEvent(participant_id=p.id, kind=span.kind, page_index=p.page_index,
+                                 started_at=ended - timedelta(seconds=span.seconds), ended_at=ended))
+    rows += [QualityEvent(participant_id=p.id, kind="rtt", page_index=p.page_index, started_at=now, value_ms=v)
+             for v in body.rtt_ms]
+    if body.clock_offset_ms is not None:
+        rows.append(QualityEvent(participant_id=p.id, kind="clock_offset", page_index=p.page_index,
+                                 started_at=now, value_ms=body.clock_offset_ms))
+    session.add_all(rows)
+    session.commit()
+    return JSONResponse({"ok": True, "stored": len(rows)})
+

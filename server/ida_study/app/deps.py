@@ -1,0 +1,105 @@
+"""FastAPI dependencies: what a route needs, looked up in one place.
+
+A route declares what it uses (``study: Study``, ``session: DbSession``, ``hub: Hub``, ``p:
+ParticipantByToken``) instead of reading ``request.app.state``; this module is the only one that
+knows where `app/main.py` keeps them (``app.state.study``, ``.engine``, ``.hub``). None of these
+parameters appears in the OpenAPI schema (they are not taken from the request), apart from the
+``token`` path parameter of `participant_by_token`, which is the route's own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends
+from fastapi.requests import HTTPConnection
+from sqlalchemy import select
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
+
+from ida_study.app.game.hub import GameHub
+from ida_study.store.db import begin_write, session_factory
+from ida_study.store.models import Participant
+from ida_study.study.setup import StudyContext
+
+MAX_TOKEN_CHARS = 100  # longer tokens are never ours: answered as unknown without a query
+
+
+def get_study(conn: HTTPConnection) -> StudyContext:
+    """The study the app serves (`install_study` in app/main.py)."""
+    return conn.app.state.study
+
+
+def get_engine(conn: HTTPConnection) -> Engine:
+    """The app's database engine (`create_app`; the study's engine for `install_study` alone)."""
+    return conn.app.state.engine
+
+
+def get_hub(conn: HTTPConnection) -> GameHub:
+    """The game hub; it exists while the app's lifespan runs (`create_app`)."""
+    return conn.app.state.hub
+
+
+def optional_hub(conn: HTTPConnection) -> GameHub | None:
+    """The game hub, or None for an app without the game (the study routes alone)."""
+    return getattr(conn.app.state, "hub", None)
+
+
+def get_session(engine: Annotated[Engine, Depends(get_engine)]) -> Iterator[Session]:
+    """A database session for the request, closed after it (the route commits what it changes)."""
+    with session_factory(engine)() as session:
+        yield session
+
+
+Study = Annotated[StudyContext, Depends(get_study)]
+Hub = Annotated[GameHub, Depends(get_hub)]
+OptionalHub = Annotated[GameHub | None, Depends(optional_hub)]
+DbSession = Annotated[Session, Depends(get_session)]
+
+
+class UnknownParticipant(LookupError):
+    """No participant has the route's token; the participant routes answer it with a 404."""
+
+    def __init__(self, token: str) -> None:
+        self.token = token
+        shown = repr(token) if len(token) <= MAX_TOKEN_CHARS else "this token"
+        super().__init__(f"no participant with token {shown}")
+
+
+def find_participant(session: Session, token: str) -> Participant | None:
+    """The participant with ``token`` (None: unknown, or a token too long to be one)."""
+    if len(token) > MAX_TOKEN_CHARS:
+        return None
+    return session.scalars(select(Participant).where(Participant.token == token)).first()
+
+
+def participant_by_token(token: str, session: DbSession) -> Participant:
+    """The participant of the ``{token}`` path parameter, in the request's session; raises
+    `UnknownParticipant` when there is none."""
+    p = find_participant(session, token)
+    if p is None:
+        raise UnknownParticipant(token)
+    return p
+
+
+ParticipantByToken = Annotated[Participant, Depends(participant_by_token)]
+
+
+def participant_for_change(token: str, study: Study) -> Iterator[tuple[Session, Participant]]:
+    """(session, participant) for a request that changes the participant of ``{token}``: the
+    participant's lock is held (two requests of one participant, a double click or two tabs, run
+    one after the other) and their row is locked against other servers' requests on the database
+    (`begin_write`; a row lock on PostgreSQL), until the route returns. The route commits."""
+    if len(token) > MAX_TOKEN_CHARS:
+        raise UnknownParticipant(token)
+    with study.participant_lock(token), study.sessions() as session:
+        begin_write(session)
+        p = session.scalars(select(Participant).where(Participant.token == token).with_for_update()).first()
+        if p is None:
+            raise UnknownParticipant(token)
+        yield session, p
+
+
+# scope="function": the locks are let go as the route returns, before its answer is sent.
+ParticipantForChange = Annotated[tuple[Session, Participant], Depends(participant_for_change, scope="function")]
