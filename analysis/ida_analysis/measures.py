@@ -16,6 +16,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import yaml
+from ida_study.export import export_tables
+from ida_study.store import models as m
+from ida_study.study.counterbalance import order_table
+from ida_study.study.protocol import protocol_from_snapshot
 from sqlalchemy import select
 from sqlalchemy.engine import Engine
 
@@ -70,9 +74,6 @@ def load_tables(engine: Engine) -> dict[str, pd.DataFrame]:
     CSV export, docs/export.md), plus the five step columns the plots use, for IDA episodes only
     (the full steps table of a study can run to millions of rows). The single place the analysis
     reads the database."""
-    from ida_study.export import export_tables
-    from ida_study.store import models as m
-
     tables = export_tables(engine, ("protocol_versions", "participants", "episodes", "answers"))
     ida_eps = tables["episodes"].loc[tables["episodes"]["mode"] == "ida", "episode_id"].tolist()
     cols = ["episode_id", "t", "obs_x", "obs_goal", "intervened"]
@@ -405,9 +406,6 @@ def _episode_table(counted: pd.DataFrame, included: pd.DataFrame, cond_ids: list
 def _design_orders(snapshot: str) -> list[list[str]] | None:
     """The protocol's table of condition orders (one row per order), or None if the snapshot is not
     a valid protocol."""
-    from ida_study.study.counterbalance import order_table
-    from ida_study.study.protocol import protocol_from_snapshot
-
     try:
         return order_table(protocol_from_snapshot(snapshot))
     except Exception:  # noqa: BLE001 - an old or hand-made snapshot: the report then says nothing on design

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from ida_study.study.counterbalance import williams
 from scipy import stats as sps
 
 from ida_analysis.measures import StudyData
@@ -237,8 +238,6 @@ def recommend(power: pd.DataFrame, target: float, orders: int) -> pd.DataFrame:
 
 def design_orders(data: StudyData, override: int | None = None) -> tuple[int, str]:
     """The number of condition orders a complete counterbalancing needs, and where it came from."""
-    from ida_study.study.counterbalance import williams
-
     if override is not None:
         return override, "given with --orders"
     if data.design_orders:

@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from ida_study.study.counterbalance import order_table
+from ida_study.study.protocol import ProtocolError, load_protocol
 
 from ida_analysis.measures import Measure, StudyData, episode_measures
 from ida_analysis.stats import AnalysisError
@@ -37,6 +39,8 @@ DEFAULT_SKILL: dict[str, dict[str, tuple[float, float]]] = {
 
 def default_pilot() -> str:
     """``human`` (the human-like surrogate) when the pilots registry has it, else ``noisy``."""
+    # torch: the surrogate pilots, the expert and the copilot load only when a study is simulated,
+    # so analysing a real study's data never imports them
     from ida_study import pilots
 
     return "human" if "human" in pilots.PILOTS else "noisy"
@@ -76,9 +80,9 @@ def spec_from_protocol(path: str | Path, pilot: str, skill: dict[str, tuple[floa
                        participants: int, episodes: int | None, step_limit: int | None, seed: int,
                        weights_dir: str | Path | None = None) -> SimulationSpec:
     """The simulation of a protocol file's conditions and order table with a surrogate pilot."""
+    # torch: the surrogate pilots, the expert and the copilot load only when a study is simulated,
+    # so analysing a real study's data never imports them
     from ida_study import pilots
-    from ida_study.study.counterbalance import order_table
-    from ida_study.study.protocol import ProtocolError, load_protocol
 
     if pilot not in pilots.PILOTS:
         raise AnalysisError(f"--pilot {pilot!r}: not a registered pilot; pilots: {', '.join(pilots.PILOTS)}")
@@ -109,6 +113,8 @@ def spec_from_protocol(path: str | Path, pilot: str, skill: dict[str, tuple[floa
 
 
 def _weights_hash(weights_dir: str | Path | None) -> str:
+    # torch: the surrogate pilots, the expert and the copilot load only when a study is simulated,
+    # so analysing a real study's data never imports them
     from ida_study.diffusion import COPILOT_FILE
     from ida_study.expert import EXPERT_FILE
 
@@ -130,6 +136,8 @@ def simulate_pool(spec: SimulationSpec, controller, progress: bool = True) -> pd
     """Fly every participant of the pool through every condition; one row per episode with the
     export's columns (participant_id, condition_id, block_index, index_in_block, mode, gamma,
     outcome, total_return, steps, interventions, pad_x, seed) plus the participant's skill."""
+    # torch: the surrogate pilots, the expert and the copilot load only when a study is simulated,
+    # so analysing a real study's data never imports them
     import torch
     from ida_study.pilots import make_pilot
     from ida_study.rollout import run_vectorized

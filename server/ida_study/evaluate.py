@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ida_study.control import ALWAYS_MODES, IA_MODES, Controller
-from ida_study.envs import OUTCOMES
+from ida_study.envs import OUTCOMES, GoalLunarLander
 from ida_study.pilots import make_pilot
 from ida_study.rollout import run_vectorized
 
@@ -125,8 +125,6 @@ def record_episode(controller: Controller, pilot: str, mode: str, path, seed: in
     """Fly one episode with rgb_array rendering and save it as an animated GIF (every ``frame_every``
     physics step, shown in real time). Returns the episode's outcome, return and length."""
     from PIL import Image
-
-    from ida_study.envs import GoalLunarLander
 
     env = GoalLunarLander(render_mode="rgb_array")
     surrogate = make_pilot(pilot, controller.expert, seed=seed)

@@ -51,6 +51,7 @@ def add_test_options(p: argparse.ArgumentParser) -> None:
 
 def options_from_args(args: argparse.Namespace):
     """WilcoxonOptions from the options `add_test_options` added."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis import WilcoxonOptions
 
     return WilcoxonOptions(zero_method=args.zero_method, correction=not args.no_correction, method=args.method,
@@ -59,6 +60,7 @@ def options_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     """Build the report; bad input prints one clear line and exits 2."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis import (
         AnalysisError,
         analyze,
@@ -97,10 +99,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _engine(url: str):
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis import AnalysisError
     from sqlalchemy import inspect
     from sqlalchemy.exc import ArgumentError, OperationalError
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.db import make_engine
 
     if url.startswith("sqlite:///") and not url.startswith("sqlite:///:memory:"):
@@ -115,6 +119,7 @@ def _engine(url: str):
     need = {"participants", "episodes", "blocks", "answers", "steps", "protocol_versions"}
     if not need <= tables:
         raise AnalysisError(f"--db {url}: not a study database (missing tables {', '.join(sorted(need - tables))})")
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.migrations import SchemaError, require_current
 
     try:

@@ -43,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _served_protocol() -> Path | None:
     """The protocol file `ida-study serve` would run here, if it exists."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.settings import Settings
 
     path = Settings().protocol
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     """Run the bots; exit 0 when every bot completed the study."""
     import torch
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.bot_script import BotScript, ScriptError, expected_answers
     from ida_study.bots import run, run_bots
     from ida_study.expert import EXPERT_FILE, load_expert

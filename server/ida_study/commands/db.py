@@ -27,6 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store import migrations as m
 
     if args.db_command == "history":
@@ -36,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     from sqlalchemy.exc import ArgumentError, OperationalError
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.db import make_engine
 
     url = args.db or "sqlite:///ida_study.db"

@@ -101,6 +101,7 @@ def run(args) -> int:
     import numpy as np
     import torch
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.control import load_controller
     from ida_study.evaluate import evaluate, format_result
     from ida_study.ia import faux_goals
@@ -113,6 +114,7 @@ def run(args) -> int:
         return 2
     goals = None if args.goals is None else faux_goals(args.goals, np.random.default_rng(args.seed))
     if args.gif is not None:
+        # loaded when this command runs: cli.py imports every command module to build its parser
         from ida_study.evaluate import record_episode
 
         print(json.dumps(record_episode(controller, args.pilot, args.mode, args.gif, seed=args.seed,

@@ -31,6 +31,7 @@ def run(args: argparse.Namespace) -> int:
     from sqlalchemy import inspect
     from sqlalchemy.exc import ArgumentError, OperationalError
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.export import ExportOptions, count_tests, export_zip, write_export
     from ida_study.store.db import make_engine
     from ida_study.store.settings import Settings
@@ -53,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"export: {args.db} is not an IDA Study database (no table {', '.join(sorted(missing))})", file=sys.stderr)
         return 2
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.migrations import SchemaError, require_current
 
     try:

@@ -49,6 +49,7 @@ def _skill(text: str) -> tuple[str, float, float]:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis.simulate import default_pilot
 
     p = sub.add_parser(
@@ -104,6 +105,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Plan; bad input prints one clear line and exits 2."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis import AnalysisError
 
     try:
@@ -117,6 +119,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _study(args: argparse.Namespace):
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis import AnalysisError, measures_from_csv, measures_from_db
 
     if args.protocol and not args.db:
@@ -126,9 +129,11 @@ def _study(args: argparse.Namespace):
     if args.db is not None:
         return (measures_from_db(_engine(args.db), protocol=args.protocol, include_test=args.include_test),
                 f"pilot data {args.db}")
+    # loaded when this command runs: cli.py imports every command module to build its parser
     import torch
     from ida_analysis.simulate import load_or_simulate, spec_from_protocol, study_from_episodes
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.control import load_controller
 
     skill = None if args.skill is None else {name: (lo, hi) for name, lo, hi in args.skill}
@@ -150,6 +155,7 @@ def _study(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_analysis.power import (
         Shift,
         design_orders,

@@ -28,6 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Check the protocol and weights, print the links, then serve until interrupted."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.store.settings import Settings
     from ida_study.study.protocol import ProtocolError, load_protocol
 
@@ -43,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     sim = None  # a pilot-only protocol: the app opens one without weights if they are missing
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
+        # loaded when this command runs: cli.py imports every command module to build its parser
         from ida_study.app.main import simulation_for
 
         try:
@@ -61,6 +63,7 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     import uvicorn
     from sqlalchemy.engine import make_url
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
     from ida_study.store.migrations import SchemaError
     from ida_study.study.setup import startup_message

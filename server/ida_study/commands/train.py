@@ -70,6 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _pad_weights(text: str) -> tuple[float, ...]:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.envs import pad_probabilities
 
     try:
@@ -81,6 +82,7 @@ def _pad_weights(text: str) -> tuple[float, ...]:
 
 
 def _expert(args) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.train.expert import ExpertConfig, export_from_checkpoint, train_expert
 
     if args.quick:
@@ -110,6 +112,7 @@ def _expert(args) -> int:
 
 
 def _demos(args) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.expert import load_expert
     from ida_study.train.demos import DemoConfig, collect_demos
 
@@ -136,6 +139,7 @@ def _train_on_demos(args, train, cfg) -> int:
 
 
 def _copilot(args) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.train.copilot import CopilotConfig, train_copilot
 
     cfg = CopilotConfig.quick() if args.quick else CopilotConfig()
@@ -155,6 +159,7 @@ def _corruption(text: str) -> tuple[float, float, float]:
 
 
 def _mlp_copilot(args) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.train.mlp_copilot import MLPCopilotConfig, train_mlp_copilot
 
     cfg = MLPCopilotConfig.quick() if args.quick else MLPCopilotConfig()
@@ -167,6 +172,7 @@ def _mlp_copilot(args) -> int:
 
 
 def _penalty(args) -> int:
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.baselines import load_mlp_copilot
     from ida_study.expert import load_expert
     from ida_study.train.penalty import PenaltyConfig, train_penalty

@@ -7,14 +7,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
-if TYPE_CHECKING:
-    from ida_study.store.migrations import SchemaChange
+from ida_study.store.migrations import SchemaChange, ensure_schema
 
 
 class Base(DeclarativeBase):
@@ -48,9 +46,6 @@ def init_db(engine: Engine) -> SchemaChange:
     Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or
     one that is not a study database. See `ida_study.store.migrations.ensure_schema`.
     """
-    # imported here: the migrations' env imports the models, which import this module (Base)
-    from ida_study.store.migrations import ensure_schema
-
     return ensure_schema(engine)
 
 

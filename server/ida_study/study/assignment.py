@@ -24,6 +24,7 @@ from sqlalchemy.orm import Session
 
 from ida_study.store.models import Connection, Participant, ProtocolVersion
 from ida_study.study.counterbalance import block_sequence, order_table
+from ida_study.study.journey import mark_abandoned
 from ida_study.study.protocol import Protocol
 
 
@@ -139,8 +140,6 @@ def release_stale(
 ) -> list[int]:
     """Mark active participants of ``protocol`` that are stale (`Presence.is_stale`) as abandoned;
     returns their ids. They become active again if they come back."""
-    from ida_study.study.journey import mark_abandoned
-
     now = now or datetime.now(UTC)
     cutoff = now - timedelta(seconds=stale_after_s)
     presence = Presence.load(session)

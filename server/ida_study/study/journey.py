@@ -33,6 +33,7 @@ from ida_study.study import questionnaire as qn
 from ida_study.study.blockspec import BlockSpec
 from ida_study.study.errors import ErrorKind, JourneyError
 from ida_study.study.flow import CompletionPage, ConsentPage, InputCheckPage, PracticePage, TextPage
+from ida_study.study.privacy import delete_participant_data
 from ida_study.study.protocol import Protocol, protocol_from_snapshot
 from ida_study.study.steps import (
     BLOCK,
@@ -560,8 +561,6 @@ def check_device(session: Session, p: Participant, report: dev.DeviceReport, rea
 def withdraw(session: Session, p: Participant) -> str:
     """The participant withdraws: their data is deleted, or kept and flagged, as the protocol says.
     Returns "delete" or "keep"."""
-    from ida_study.study.privacy import delete_participant_data
-
     if p.state in (WITHDRAWN, DELETED):
         raise JourneyError(ErrorKind.ENDED, "you have already withdrawn from this study", {"state": p.state})
     if p.state in (DECLINED, SCREENED_OUT):

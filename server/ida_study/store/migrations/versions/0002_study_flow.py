@@ -102,6 +102,8 @@ _visits = sa.table(
 
 def _step_for(steps, state: str | None, block_index: int | None):
     """The step of ``steps`` that a 0.1.0 state (already renamed) and block index mean."""
+    # the study's page planner places 0.1.0's participants; a data migration's one import from above the
+    # store, loaded only while a 0.1.0 database is upgraded (docs/architecture.md)
     from ida_study.study import steps as st
 
     if state in (st.BLOCK,):
@@ -123,6 +125,8 @@ def _old(state: str | None) -> str | None:
 
 
 def _place_participants(conn) -> None:
+    # the study's page planner places 0.1.0's participants; a data migration's one import from above the
+    # store, loaded only while a 0.1.0 database is upgraded (docs/architecture.md)
     from ida_study.study.steps import COMPLETED, DECLINED, EXCLUDED, plan_of
 
     snapshots = dict(conn.execute(sa.select(_versions.c.id, _versions.c.snapshot)).all())
@@ -159,6 +163,8 @@ def _place_participants(conn) -> None:
 
 def _rewrite_history(conn, p, steps, transitions, answers) -> None:
     """New state names, page indices and page visits of one participant's transitions and answers."""
+    # the study's page planner places 0.1.0's participants; a data migration's one import from above the
+    # store, loaded only while a 0.1.0 database is upgraded (docs/architecture.md)
     from ida_study.study.steps import COMPLETED
 
     visits = []
