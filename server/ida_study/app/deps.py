@@ -63,8 +63,9 @@ class UnknownParticipant(LookupError):
 
     def __init__(self, token: str) -> None:
         self.token = token
-        shown = repr(token) if len(token) <= MAX_TOKEN_CHARS else "this token"
-        super().__init__(f"no participant with token {shown}")
+        # an overlong token is not echoed back (it is never one of ours)
+        super().__init__(f"no participant with token {token!r}" if len(token) <= MAX_TOKEN_CHARS
+                         else "no participant with this token")
 
 
 def find_participant(session: Session, token: str) -> Participant | None:
@@ -103,3 +104,16 @@ def participant_for_change(token: str, study: Study) -> Iterator[tuple[Session, 
 
 # scope="function": the locks are let go as the route returns, before its answer is sent.
 ParticipantForChange = Annotated[tuple[Session, Participant], Depends(participant_for_change, scope="function")]
+
+
+def assignment_lock(study: Study) -> Iterator[None]:
+    """Hold the study's assignment lock (choosing an order and writing it, `StudyContext.assign_lock`)
+    until the route returns. A route that may assign declares it BEFORE its `ParticipantForChange`
+    (dependencies are entered in the order of the parameters): the lock order is then the one
+    enrolment uses, assignment lock before the database's write lock, and the two never wait on
+    each other."""
+    with study.assign_lock:
+        yield
+
+
+AssignmentLock = Annotated[None, Depends(assignment_lock, scope="function")]

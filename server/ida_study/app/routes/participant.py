@@ -32,6 +32,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from ida_study.app.deps import (
+    AssignmentLock,
     DbSession,
     OptionalHub,
     ParticipantByToken,
@@ -282,7 +283,7 @@ class DeviceIn(DeviceReport):
 
 
 @router.post("/api/p/{token}/device", response_model=ViewOut, responses=ERRORS)
-def post_device(body: DeviceIn, target: ParticipantForChange, study: Study) -> JSONResponse:
+def post_device(body: DeviceIn, study: Study, _assigning: AssignmentLock, target: ParticipantForChange) -> JSONResponse:
     """The device gate before consent: a refused device ends in screened_out (with the reason; no
     order slot); a window too small may be enlarged and checked again."""
 
@@ -294,8 +295,8 @@ def post_device(body: DeviceIn, target: ParticipantForChange, study: Study) -> J
         ok = journey.check_device(session, p, body, reassign if p.test_kind != "preview" else None)
         return {"device_ok": ok}
 
-    with study.assign_lock:  # a reinstated participant is assigned afresh
-        return _with_participant(target, action)
+    # a reinstated participant is assigned afresh: the assignment lock is held (AssignmentLock)
+    return _with_participant(target, action)
 
 
 class WithdrawIn(BaseModel):
