@@ -31,9 +31,10 @@ def run(args: argparse.Namespace) -> int:
     from sqlalchemy import inspect
     from sqlalchemy.exc import ArgumentError, OperationalError
 
-    from ida_study.app.config import Settings
-    from ida_study.app.db import make_engine
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.export import ExportOptions, count_tests, export_zip, write_export
+    from ida_study.store.db import make_engine
+    from ida_study.store.settings import Settings
     from ida_study.study.privacy import load_salt
 
     if args.db is None:
@@ -53,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"export: {args.db} is not an IDA Study database (no table {', '.join(sorted(missing))})", file=sys.stderr)
         return 2
-    from ida_study.app.migrations import SchemaError, require_current
+    # loaded when this command runs: cli.py imports every command module to build its parser
+    from ida_study.store.migrations import SchemaError, require_current
 
     try:
         require_current(engine)
