@@ -1,9 +1,13 @@
 """Load benchmark of the live game: N bot sessions in IDA mode against one local server.
 
     python benchmarks/load.py --n 10 25 50 --seconds 30 [--out docs/results/load.md]
+    python benchmarks/load.py --n 50 --seconds 60 --store sqlite postgres --repeat 3
 
 For each N: starts the server as a subprocess on 127.0.0.1 (the real app and tick scheduler,
-a SQLite file in a temporary folder, every step written), connects N bots over real websockets
+every step written: a SQLite file in a temporary folder, or with ``--store postgres`` a fresh
+database on a private PostgreSQL cluster this benchmark starts, as the tests do (tests/pg_support.py:
+Debian's initdb in a temporary folder, a loopback port, fsync off), or on the server ``--pg-url``
+names), connects N bots over real websockets
 (noisy surrogate pilots in this process, acting on each frame), waits until every session is
 stepping, then measures for ``--seconds``:
 
@@ -39,6 +43,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import ExitStack, contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -46,6 +51,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SPS = 50
+STORES = ("sqlite", "postgres")
 
 
 # -- the server side (runs in the subprocess) ---------------------------------------------------
@@ -289,10 +295,35 @@ def _run_bots(coro, nice: int):
     return box["out"]
 
 
+@contextmanager
+def _postgres(url: str | None):
+    """A function making a fresh empty database for one run: on the PostgreSQL server at ``url``
+    (its role needs CREATEDB), else on a private cluster started here (stopped at the end)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from pg_support import private_cluster
+    from sqlalchemy.engine import make_url
+
+    def fresh(base: str) -> str:
+        import psycopg
+
+        u = make_url(base)
+        name = f"ida_load_{secrets.token_hex(4)}"
+        with psycopg.connect(host=u.host, port=u.port, user=u.username, password=u.password,
+                             dbname=u.database or "postgres", autocommit=True) as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+        return u.set(drivername="postgresql+psycopg", database=name).render_as_string(hide_password=False)
+
+    if url:
+        yield lambda: fresh(url), "the PostgreSQL server at " + make_url(url).render_as_string(hide_password=True)
+        return
+    with private_cluster() as pg:
+        yield lambda: fresh(pg.url()), "a private PostgreSQL cluster on loopback (initdb, fsync off)"
+
+
 def run_one(n: int, seconds: float, sps: int, expert, torch_threads: int, inference: str, workers: int,
-            bots_nice: int = 0) -> dict:
+            bots_nice: int = 0, pg_db=None) -> dict:
     with tempfile.TemporaryDirectory(prefix="ida-load-") as tmp:
-        db = f"sqlite:///{Path(tmp) / 'load.db'}"
+        db = pg_db() if pg_db is not None else f"sqlite:///{Path(tmp) / 'load.db'}"
         tokens = _participants(db, n)
         port = _free_port()
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -337,6 +368,12 @@ def main() -> int:
                     "one run per value)")
     ap.add_argument("--bots-nice", type=int, nargs="+", default=[0],
                     help="nice value(s) of the bots' thread (0: the server's priority; one run per value)")
+    ap.add_argument("--store", nargs="+", choices=STORES, default=["sqlite"],
+                    help="where the server writes the steps: a SQLite file, or a fresh database on PostgreSQL "
+                    "(a private cluster started here unless --pg-url); one run per value, interleaved")
+    ap.add_argument("--pg-url", help="with --store postgres: a PostgreSQL server to use instead of a private "
+                    "cluster (postgresql+psycopg://user@host:port/db; the role needs CREATEDB: every run gets "
+                    "a fresh database)")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each configuration, interleaved "
                     "(the machine's speed drifts between runs: repeats show the spread)")
     ap.add_argument("--out", type=Path, help="write the results as markdown here")
@@ -363,12 +400,24 @@ def main() -> int:
 
     controller, source = _controller()  # the bots' expert (their surrogate pilots use its actor)
     env_step = bare_env_step_s()
-    rows = []
-    configs = [(i, w, b) for i in args.inference for w in (args.workers if i == "process" else [0])
-               for b in args.bots_nice]
+    configs = [(i, w, b, st) for i in args.inference for w in (args.workers if i == "process" else [0])
+               for b in args.bots_nice for st in args.store]
     runs = [(c, n, k) for k in range(1, args.repeat + 1) for c in configs for n in args.n]
-    for (inference, workers, bots_nice), n, run_no in runs:
-        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers, bots_nice)
+    stack = ExitStack()
+    pg_db, pg_where = stack.enter_context(_postgres(args.pg_url)) if "postgres" in args.store else (None, None)
+    with stack:
+        rows = _run_all(runs, args, controller, env_step, pg_db)
+    _report(rows, args, source, env_step, pg_where)
+    return 0
+
+
+def _run_all(runs, args, controller, env_step, pg_db) -> list[dict]:
+    from tqdm import tqdm
+
+    rows = []
+    for (inference, workers, bots_nice, store), n, run_no in tqdm(runs, desc="load runs", unit="run"):
+        r = run_one(n, args.seconds, args.sps, controller.expert, args.torch_threads, inference, workers, bots_nice,
+                    pg_db if store == "postgres" else None)
         s0, s1 = r["start"], r["end"]
         steps = s1["session_steps"]
         worker_cpu = s1["worker_cpu_s"] - s0["worker_cpu_s"]
@@ -377,6 +426,7 @@ def main() -> int:
         row = {
             "run": run_no,
             "inference": f"{workers} worker process{'es' if workers > 1 else ''}" if workers else "thread",
+            "store": store,
             "n": n,
             "bots_nice": bots_nice,
             "rate_median": float(np.median(rates)),
@@ -401,7 +451,13 @@ def main() -> int:
             "writer_errors": s1["writer_errors"],
         }
         rows.append(row)
-        print(json.dumps(row), flush=True)
+        tqdm.write(json.dumps(row))
+    return rows
+
+
+def _report(rows: list[dict], args, source: str, env_step: float, pg_where: str | None) -> None:
+    import torch
+
     training = _other_busy_processes()
     meta = {
         "command": "python benchmarks/load.py " + " ".join(sys.argv[1:]),
@@ -413,12 +469,12 @@ def main() -> int:
         "training_running": any("train" in p for p in training),
         "other_busy_processes": training,
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "postgres": pg_where,
     }
     print(json.dumps(meta))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(_markdown(rows, meta, args))
-    return 0
 
 
 def _markdown(rows: list[dict], meta: dict, args) -> str:
@@ -436,18 +492,20 @@ def _markdown(rows: list[dict], meta: dict, args) -> str:
         "```",
         "",
         f"Every session: IDA mode (γ = 0.2, the 9 pads as goal space), {args.sps} steps/s, a noisy "
-        f"surrogate pilot bot on a real websocket, every step written to SQLite. Window: {args.seconds:g} s "
+        f"surrogate pilot bot on a real websocket, every step written to the store (SQLite: a WAL file in a "
+        f"temporary folder{'; PostgreSQL: a fresh database on ' + meta['postgres'] if meta['postgres'] else ''}). "
+        f"Window: {args.seconds:g} s "
         f"per row after all sessions run. Bare env step: {meta['bare_env_step_us']:.1f} µs CPU.",
         "",
-        "| run | inference | bots nice | sessions | steps/s per session (median / min) | late ticks "
+        "| run | store | inference | bots nice | sessions | steps/s per session (median / min) | late ticks "
         "| of them lane busy | p50 / p99 tick ms | p50 / p99 simulator ms: wall / CPU | p99 lateness ms "
         "| mean batch | input → frame ms p50 / p99 | server CPU / session-step "
         "| ratio to bare env step | CPU cores: server / inference workers / bots | load avg |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['run']} | {r['inference']} | {r['bots_nice']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} "
+            f"| {r['run']} | {r['store']} | {r['inference']} | {r['bots_nice']} | {r['n']} | {r['rate_median']:.1f} / {r['rate_min']:.1f} "
             f"| {100 * (r['late_fraction'] or 0):.2f} % ({r['ticks']} ticks) | {r['late_lane_busy']} "
             f"| {r['tick_ms_p50']:.2f} / {r['tick_ms_p99']:.2f} "
             f"| {r['sim_wall_ms_p50']:.1f} / {r['sim_wall_ms_p99']:.1f}; {r['sim_cpu_ms_p50']:.1f} / {r['sim_cpu_ms_p99']:.1f} "
