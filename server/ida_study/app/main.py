@@ -22,7 +22,7 @@ from ida_study.app.game.hub import BlockSource, GameHub
 from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.routes import game
+from ida_study.app.routes import game, readiness
 from ida_study.control import Controller, load_controller
 
 log = logging.getLogger("ida_study.app")
@@ -108,6 +108,7 @@ def create_app(
         from ida_study.study.setup import install_study, open_study
 
         install_study(app, open_study(settings, engine))
+        app.include_router(readiness.router)
     app.include_router(game.router)
     app.mount("/static", StaticFiles(directory=settings.web_dir), name="static")
     return app

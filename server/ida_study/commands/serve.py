@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, help="port (default 8000)")
     p.add_argument("--weights", type=Path, help="folder with expert.pt and copilot.pt (default: the shipped weights)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    p.add_argument("--production", action="store_true", help="run the readiness check (`ida-study check`) first and "
+                   "refuse to start on an error, printing each")
     p.set_defaults(func=run)
 
 
@@ -40,6 +42,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"ida-study serve: cannot use the protocol: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.production and not production_ready(settings, protocol):
+        return 2
     sim = None  # a pilot-only protocol: the app opens one without weights if they are missing
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
@@ -55,6 +59,24 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if sim is not None:
             sim.close()
+
+
+def production_ready(settings, protocol) -> bool:
+    """``--production``: the readiness check, printed; False (with each error on stderr) on an error.
+    The https check can only be made from a request through the proxy: here it is a warning until
+    `ida-study check --url` or the dashboard's panel makes it."""
+    from ida_study.readiness import exit_code, render, run_checks
+
+    checks = run_checks(settings, protocol)
+    print("readiness check (--production):\n" + render(checks), flush=True)
+    if exit_code(checks) < 2:
+        return True
+    for c in checks:
+        if c.level == "error":
+            print(f"ida-study serve --production: {c.name}: {c.message}" + (f" (fix: {c.fix})" if c.fix else ""),
+                  file=sys.stderr)
+    print("ida-study serve --production: not starting (errors above); without --production it would", file=sys.stderr)
+    return False
 
 
 def _serve(args: argparse.Namespace, settings, sim) -> int:
