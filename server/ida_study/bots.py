@@ -15,6 +15,7 @@ import asyncio
 import json
 import random
 import secrets
+import ssl
 import time
 from collections import deque
 from collections.abc import Callable
@@ -151,18 +152,26 @@ def _input(seq: int, main: float, side: float) -> str:
     return json.dumps({"type": "input", "seq": seq, "t": time.time() * 1e3, "main": main, "side": side})
 
 
+def _tls(ws_url: str, ssl_context: ssl.SSLContext | None) -> dict:
+    """websockets' ``ssl`` argument: only for a wss:// URL (it refuses one for ws://)."""
+    return {"ssl": ssl_context} if ssl_context is not None and ws_url.startswith("wss://") else {}
+
+
 async def play_block(
-    ws_url: str, pilot: BotPilot, *, open_timeout: float = 30.0, result: BlockResult | None = None
+    ws_url: str, pilot: BotPilot, *, open_timeout: float = 30.0, result: BlockResult | None = None,
+    ssl_context: ssl.SSLContext | None = None,
 ) -> BlockResult:
     """Play the participant's current block to its end (``block_done``), reconnecting if dropped.
 
     ``result`` (optional) is filled in as the block runs, for callers that watch it live.
+    ``ssl_context``: whom a wss:// server's certificate must come from (default: the system's CAs).
     """
     result = result if result is not None else BlockResult()
     seq = 0
     for attempt in range(RECONNECTS + 1):
         try:
-            async with connect(ws_url, open_timeout=open_timeout, max_size=1 << 20, compression=None) as ws:
+            async with connect(ws_url, open_timeout=open_timeout, max_size=1 << 20, compression=None,
+                               **_tls(ws_url, ssl_context)) as ws:
                 last: tuple[float, float] | None = None
                 pending: dict[int, float] = {}  # input seq -> when it was sent
                 first_t: float | None = None
@@ -249,10 +258,10 @@ DESKTOP = {"width": 1280, "height": 720, "screen_width": 1920, "screen_height": 
            "fine_pointer": True, "hover": True, "mobile": False, "user_agent": "ida-study-bots"}
 
 
-async def _input_check(ws_url: str) -> list[str]:
+async def _input_check(ws_url: str, ssl_context: ssl.SSLContext | None = None) -> list[str]:
     """Press left, right and the main engine on the input-check socket; the server's echo confirms each."""
     passed = []
-    async with connect(ws_url, open_timeout=30, compression=None) as ws:
+    async with connect(ws_url, open_timeout=30, compression=None, **_tls(ws_url, ssl_context)) as ws:
         for seq, (name, main, side) in enumerate([("left", -1.0, -1.0), ("right", -1.0, 1.0), ("main", 1.0, 0.0)]):
             await ws.send(_input(seq, main, side))
             echo = json.loads(await asyncio.wait_for(ws.recv(), 10))
@@ -266,12 +275,14 @@ async def run_participant(
     link_url: str, pilot: BotPilot, *, bot: int = 0, seed: int = 0, timeout: float = 30.0,
     script: BotScript | None = None, expected: dict | None = None,
     on_block: Callable[[BotReport, BlockResult], None] | None = None,
+    ssl_context: ssl.SSLContext | None = None,
 ) -> BotReport:
     """Take part once through ``link_url`` (an open/single link, or a /p/{token} page URL).
 
     The pages other than the game are done by `ida_study.bot_script.PageBot`: by ``script`` where
     it says, else valid random answers (``expected``: attention checks' answers, by questionnaire).
-    ``on_block(report, block)`` is called as each block finishes (progress lines).
+    ``on_block(report, block)`` is called as each block finishes (progress lines). ``ssl_context``:
+    whom an https/wss server's certificate must come from (default: the system's CAs).
     """
     report = BotReport(bot=bot)
     pages = PageBot(random.Random(seed), script, expected)
@@ -280,7 +291,8 @@ async def run_participant(
     base = f"{parts.scheme}://{parts.netloc}"
     ws_base = ("wss://" if parts.scheme == "https" else "ws://") + parts.netloc
     try:
-        async with httpx.AsyncClient(base_url=base, timeout=timeout, follow_redirects=False) as http:
+        async with httpx.AsyncClient(base_url=base, timeout=timeout, follow_redirects=False,
+                                     verify=ssl_context if ssl_context is not None else True) as http:
             if parts.path.startswith("/p/"):
                 token = parts.path.split("/")[2]
             else:
@@ -312,9 +324,9 @@ async def run_participant(
                     continue
                 report.states.append(state)
                 if state in PAGE_STATES:
-                    view = await pages.act(view, post, lambda: _input_check(f"{ws_base}/ws/input-check/{token}"))
+                    view = await pages.act(view, post, lambda: _input_check(f"{ws_base}/ws/input-check/{token}", ssl_context))
                 elif state in ("practice", "block"):
-                    report.blocks.append(await play_block(f"{ws_base}/ws/game/{token}", pilot))
+                    report.blocks.append(await play_block(f"{ws_base}/ws/game/{token}", pilot, ssl_context=ssl_context))
                     if on_block is not None:
                         on_block(report, report.blocks[-1])
                     resp = await http.get(api + "/state")  # block_done came after the journey moved on
@@ -341,16 +353,20 @@ async def run_participant(
 async def run_bots(link_url: str, n: int, pilot_kind: str, expert, *, seed: int = 0, stagger_s: float = 0.05,
                    script: BotScript | None = None, expected: dict | None = None,
                    on_block: Callable[[BotReport, BlockResult], None] | None = None,
-                   on_done: Callable[[BotReport], None] | None = None) -> list[BotReport]:
+                   on_done: Callable[[BotReport], None] | None = None,
+                   cafile: str | None = None) -> list[BotReport]:
     """``n`` concurrent participants through ``link_url``, each with its own ``pilot_kind`` surrogate
     (and the same ``script``, if given; ``expected``: attention checks' answers). ``on_block`` /
-    ``on_done`` are called as each block / each bot finishes."""
+    ``on_done`` are called as each block / each bot finishes. ``cafile``: a CA certificate (PEM) an
+    https server's certificate must come from, instead of the system's CAs (a private or self-signed
+    certificate)."""
     pool = PilotPool(pilot_kind, expert, n, seed=seed)
+    ssl_context = ssl.create_default_context(cafile=cafile) if cafile else None
 
     async def one(i: int) -> BotReport:
         await asyncio.sleep(i * stagger_s)  # arrivals a little apart, as people's are
         report = await run_participant(link_url, pool.handle(i), bot=i, seed=seed + i, script=script,
-                                       expected=expected, on_block=on_block)
+                                       expected=expected, on_block=on_block, ssl_context=ssl_context)
         if on_done is not None:
             on_done(report)
         return report

@@ -220,19 +220,17 @@ _ALPHABETS = [
 def token_bits(token: str) -> tuple[float, str]:
     """An estimate of the token's entropy: length × log2(alphabet), the alphabet being the smallest
     of `_ALPHABETS` that holds every character of the token (trailing ``=`` padding not counted;
-    beyond printable ASCII: 94 + each other distinct character). It is an upper bound: it assumes
+    beyond printable ASCII: the distinct characters used), or only the distinct characters used
+    when they are fewer than a quarter of that (a pattern like 'aaaa…'). It is an upper bound: it assumes
     every character was drawn at random from that alphabet, which holds for a generated token and
     not for a word or a pattern someone typed."""
     body = token.rstrip("=") if len(token.rstrip("=")) >= len(token) - 2 else token
     chars = set(body)
-    for name, alphabet in _ALPHABETS:
-        if chars <= set(alphabet):
-            size = len(alphabet)
-            break
-    else:
-        name = "printable ASCII and others"
-        size = 94 + len(chars - set(_ALPHABETS[-1][1]))
-    bits = len(body) * math.log2(size)
+    fits = [(name, len(set(alphabet))) for name, alphabet in _ALPHABETS if chars <= set(alphabet)]
+    name, size = fits[0] if fits else ("the distinct characters used (beyond printable ASCII)", len(chars))
+    if len(chars) < min(size, len(body)) / 4:  # 'aaaa…', 'abab…': a pattern, not random draws
+        name, size = f"only {len(chars)} distinct character(s): a pattern", len(chars)
+    bits = len(body) * math.log2(size) if size > 1 else 0.0
     return bits, f"{len(body)} characters × log2({size}), {name}"
 
 

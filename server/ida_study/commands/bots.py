@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--protocol", type=Path, help="the study's protocol file, for its attention checks' answers (the "
                    "page never tells them; default: the file `ida-study serve` runs, IDA_STUDY_PROTOCOL); an "
                    "answer is used only for an item with the same id and wording")
+    p.add_argument("--cafile", type=Path, help="a CA certificate (PEM) to trust for an https/wss server, instead of "
+                   "the system's CAs (a private or self-signed certificate)")
     p.set_defaults(func=run)
 
 
@@ -65,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
     except (ScriptError, ProtocolError) as exc:
         print(f"ida-study bots: {exc}", file=sys.stderr)
         return 2
+    if args.cafile is not None and not args.cafile.is_file():
+        print(f"ida-study bots: --cafile {args.cafile}: no such file", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     try:
         expert = load_expert(None if args.weights is None else args.weights / EXPERT_FILE)
@@ -86,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         reports = run(run_bots(args.url, args.n, args.pilot, expert, seed=args.seed, script=script,
-                               expected=expected, on_block=block_done, on_done=bot_done))
+                               expected=expected, on_block=block_done, on_done=bot_done,
+                               cafile=str(args.cafile) if args.cafile else None))
     finally:
         bar.close()
     outcomes = Counter(o for r in reports for b in r.blocks for o in b.outcomes)
