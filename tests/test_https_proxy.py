@@ -31,7 +31,7 @@ from live_support import REPO, ServeProcess, free_port
 
 NGINX = "/usr/sbin/nginx"
 TEMPLATE = REPO / "deploy" / "nginx-https.conf"
-ADMIN = "Xo3h2kQ0pL7vT9wZ1cR5bN8mF4dS6gJ2aE0yU3iO7qW"  # 43 base64url characters: 258 bits
+ADMIN = "Xo3h2kQ0pL7vT9wZ1cR5bN8mF4dS6gJ2aE0yU3iO7qW"  # 43 letters and digits: 43 × log2(62) = 256 bits
 
 
 def _require(tool: str) -> None:
@@ -165,9 +165,9 @@ def test_bots_complete_over_https_and_wss_through_nginx(stack):
     server, base, cert, http_port = stack
     auth = {"Authorization": f"Bearer {ADMIN}"}
     with httpx.Client(verify=ssl.create_default_context(cafile=str(cert)), timeout=30) as http:
-        path = http.get(base + "/api/admin/overview", headers=auth).json()["links"]["open"]
-    link = base + path
-    assert link.startswith("https://")
+        link = http.get(base + "/api/admin/overview", headers=auth).json()["links"]["open"]
+    assert link.startswith(base + "/s/"), link  # the server builds it from what the proxy passed on
+    path = link.removeprefix(base)
     done = _cli("bots", "--url", link, "--n", "2", "--pilot", "noisy", "--cafile", str(cert), "--json",
                 "--protocol", str(server.protocol), cwd=server.tmp_path)
     assert done.returncode == 0, done.stdout + done.stderr
@@ -217,7 +217,7 @@ def test_the_readiness_check_sees_https_in_front(stack):
     checks = {c["name"]: c for c in json.loads(seen.stdout)}
     assert checks["https"]["level"] == "ok", checks["https"]
     assert "X-Forwarded-Proto: https" in checks["https"]["message"]
-    assert checks["admin_token"]["level"] == "ok" and "258 bits" in checks["admin_token"]["message"]
+    assert checks["admin_token"]["level"] == "ok" and "256 bits" in checks["admin_token"]["message"]
     assert checks["migrations"]["level"] == "ok"
     assert seen.returncode == max({"ok": 0, "warning": 1, "error": 2}[c["level"]] for c in checks.values())
 
