@@ -153,6 +153,10 @@ def test_migrations_and_clock_on_postgresql(pg_url):
     assert migrations_check(engine).message.endswith("(current)")
     c = clock_check(engine, ntp=lambda: (True, "test"))
     assert c.level == "ok" and "database server's clock is" in c.message  # the same machine: within a second
+    disk = disk_check(pg_url, _protocol(), participants=10, engine=engine)
+    assert disk.level == "ok" and "265 bytes per step row" in disk.message and "free in" in disk.message  # its data dir
+    remote = disk_check("postgresql+psycopg://ida@db.example.org/study", _protocol(), participants=10)
+    assert remote.level == "warning" and "cannot see" in remote.message
     engine.dispose()
 
 
@@ -260,6 +264,7 @@ def test_admin_readiness_endpoint_and_health(tmp_path):
     app = create_app(settings)
     with TestClient(app) as client:
         assert client.get("/api/admin/readiness").status_code == 401
+        assert client.get("/api/admin/readiness", headers={"Authorization": "Bearer wrong"}).status_code == 403
         r = client.get("/api/admin/readiness", headers={"Authorization": f"Bearer {STRONG}",
                                                           "X-Forwarded-Proto": "https"}, params={"participants": 12})
         assert r.status_code == 200, r.text
