@@ -45,7 +45,6 @@ from sqlalchemy.exc import SQLAlchemyError
 from ida_study.app.config import Settings
 from ida_study.app.db import make_engine
 from ida_study.app.migrations import (
-    SchemaError,
     current_revision,
     head_revision,
     history,
@@ -290,6 +289,9 @@ def database_check(url: str, *, other_nodes: int | None = None) -> Check:
                  "use SQLite for one server or PostgreSQL")
 
 
+CANNOT_OPEN = "cannot open the database"
+
+
 def migrations_check(engine: Engine) -> Check:
     """The database's schema revision against the newest shipped (without changing anything)."""
     head = head_revision()
@@ -300,7 +302,7 @@ def migrations_check(engine: Engine) -> Check:
             rev = current_revision(conn)
             tables = _table_names(conn)
     except SQLAlchemyError as exc:
-        return Check("migrations", "error", f"cannot open the database: {_first_line(exc)}",
+        return Check("migrations", "error", f"{CANNOT_OPEN}: {_first_line(exc)}",
                      "check the URL, that the server runs and that the role may connect")
     known = {r for r, _d, _m in history()}
     if rev is None and not tables:
@@ -612,21 +614,16 @@ def run_checks(settings: Settings, protocol: Protocol, *, seen: SeenRequest | No
     if own:
         engine = make_engine(settings.db)
     try:
-        reachable = True
-        checks = [https or https_check(seen), admin_token_check(settings, *(admin or ())),
-                  database_check(settings.db, other_nodes=other_nodes), migrations_check(engine)]
-        if checks[-1].level == "error" and checks[-1].message.startswith("cannot open"):
-            reachable = False
-        checks.append(weights_check(Path(settings.weights_dir), protocol, load=load_weights))
-        missing = sqlite_file_missing(engine)
-        checks.append(disk_check(settings.db, protocol, participants, None if missing or not reachable else engine))
-        checks.append(clock_check(None if missing or not reachable else engine))
-    except SchemaError as exc:  # pragma: no cover - migrations_check reports these itself
-        checks.append(Check("migrations", "error", str(exc)))
+        migrations = migrations_check(engine)
+        # the disk and clock checks ask the database only when it exists and opens
+        live = None if sqlite_file_missing(engine) or migrations.message.startswith(CANNOT_OPEN) else engine
+        return [https or https_check(seen), admin_token_check(settings, *(admin or ())),
+                database_check(settings.db, other_nodes=other_nodes), migrations,
+                weights_check(Path(settings.weights_dir), protocol, load=load_weights),
+                disk_check(settings.db, protocol, participants, live), clock_check(live)]
     finally:
         if own:
             engine.dispose()
-    return checks
 
 
 def render(checks: list[Check]) -> str:
