@@ -211,6 +211,15 @@ def test_eval_runs_the_baselines_on_the_shipped_weights(mode, capsys):
     assert r["intervention_rate"] == 1.0 if mode == "mlp_copilot" else 0.0 <= r["intervention_rate"] <= 1.0
 
 
+def test_shipped_expert_meets_the_bar_on_the_must_show_seeds(shipped):
+    """Issue 15's must-show: the expert alone lands at least 95 % over 180 episodes from seed 5
+    (docs/model_card.md has the 900-episode checks on other seeds, with every pad)."""
+    r = evaluate(shipped, "expert", "pilot", 180, seed=5)
+    assert r["success_rate"] >= 0.95, r["success_rate"]
+    assert r["crash_rate"] <= 0.02, r["crash_rate"]
+    assert min(r["success_by_pad"].values()) >= 0.9, r["success_by_pad"]
+
+
 def test_human_pilot_alone_lands_rarely(shipped):
     r = evaluate(shipped, "human", "pilot", 90, seed=11)
     assert 0.05 <= r["success_rate"] <= 0.30, r["success_rate"]
@@ -250,7 +259,7 @@ def test_live_game_episode_in_each_baseline_mode(tmp_path, shipped, mode):
     from fastapi.testclient import TestClient
     from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
     from ida_study.app.main import create_app
-    from ida_study.app.models import Episode, Step
+    from ida_study.store.models import Episode, Step
     from sqlalchemy import create_engine, select
     from sqlalchemy.orm import Session
 

@@ -13,8 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 from game_support import FixedBlocks, add_participants, run_episode_over, settings_for, spec
 from ida_study.app.main import create_app
-from ida_study.app.models import Episode, Step
 from ida_study.inference import InferenceError, WorkerProcess
+from ida_study.store.models import Episode, Step
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session
 from starlette.websockets import WebSocketDisconnect
@@ -191,7 +191,7 @@ def test_the_thread_simulator_sets_torchs_thread_count_on_its_own_thread():
 def test_tick_statistics_split_late_ticks_by_cause():
     """A late tick whose lane's previous request was answered after the tick was due counts as
     *lane busy*; one whose lane was free counts only as late (the event loop woke late)."""
-    from ida_study.app.game.hub import TickStats
+    from ida_study.app.game.scheduler import TickStats
 
     stats = TickStats()
     stats.tick(10.0, due_at=9.995, free_at=9.99, allowed=0.01, batch=25)  # 5 ms: on time

@@ -15,9 +15,6 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from ida_study.app.config import Settings
-from ida_study.app.db import init_db, make_engine
-from ida_study.app.migrations import ensure_schema, head_revision
 from ida_study.readiness import (
     STEP_ROW_BYTES,
     Check,
@@ -36,6 +33,9 @@ from ida_study.readiness import (
     token_bits,
     weights_check,
 )
+from ida_study.store.db import init_db, make_engine
+from ida_study.store.migrations import ensure_schema, head_revision
+from ida_study.store.settings import PACKAGE_DIR, Settings
 from ida_study.study.protocol import load_protocol
 from sqlalchemy import text
 
@@ -162,8 +162,6 @@ def test_migrations_and_clock_on_postgresql(pg_url):
 
 # -- weights -------------------------------------------------------------------------------------
 def test_weights_present_loadable_or_not(tmp_path):
-    from ida_study.app.config import PACKAGE_DIR
-
     shipped = PACKAGE_DIR / "weights"
     ok = weights_check(shipped, _protocol())
     assert ok.level == "ok" and "load and decide" in ok.message

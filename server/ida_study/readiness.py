@@ -42,14 +42,15 @@ from sqlalchemy import text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 
-from ida_study.app.config import Settings
-from ida_study.app.db import make_engine
-from ida_study.app.migrations import (
+from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.migrations import (
     current_revision,
     head_revision,
     history,
     sqlite_file_missing,
 )
+from ida_study.store.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion, Step
+from ida_study.store.settings import Settings
 from ida_study.study.flow import PracticePage
 from ida_study.study.protocol import Protocol
 from ida_study.study.setup import admin_token_file
@@ -332,6 +333,7 @@ def _first_line(exc: BaseException) -> str:
 
 # -- weights --------------------------------------------------------------------------------------
 def _needed_files(modes: set[str]) -> list[str]:
+    # the weight modules load torch: only when weights are checked (cli.py imports every command)
     from ida_study.baselines import MLP_COPILOT_FILE, PENALTY_FILE
     from ida_study.diffusion import COPILOT_FILE
     from ida_study.expert import EXPERT_FILE
@@ -366,6 +368,7 @@ def weights_check(weights_dir: Path, protocol: Protocol, *, load: bool = True) -
         return Check("weights", "ok", f"{', '.join(files)} present in {weights_dir} (loaded by the server at start)")
     import numpy as np
 
+    # loads torch and the networks: only when weights are checked
     from ida_study.control import load_controller
 
     try:
@@ -453,8 +456,7 @@ def measure_step_row_bytes(url: str, rows: int = 20_000, seed: int = 0) -> float
     checkpoint; PostgreSQL: pg_total_relation_size of steps)."""
     import numpy as np
 
-    from ida_study.app.db import init_db, session_factory
-    from ida_study.app.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion, Step
+    # gymnasium and Box2D: only for this measurement
     from ida_study.envs import GoalLunarLander
 
     engine = make_engine(url)

@@ -10,8 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-from ida_study.readiness import DEFAULT_PARTICIPANTS
-
 
 def _participants(text: str) -> int:
     if not text.isdigit() or not 1 <= int(text) <= 1_000_000:
@@ -37,16 +35,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "proxy shows whether the server sees https")
     p.add_argument("--cafile", type=Path, help="with --url: a CA certificate to trust (a private or self-signed "
                    "certificate; by default the system's CAs)")
-    p.add_argument("--participants", type=_participants, default=DEFAULT_PARTICIPANTS,
-                   help=f"participants to plan disk for (default {DEFAULT_PARTICIPANTS})")
+    p.add_argument("--participants", type=_participants,
+                   help="participants to plan disk for (default: readiness.DEFAULT_PARTICIPANTS, 200)")
     p.add_argument("--json", action="store_true", help="print the checks as JSON (a list of {name, level, message, "
                    "fix})")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ida_study.app.config import Settings
-    from ida_study.readiness import exit_code, fetch_health, render, run_checks
+    # loaded when this command runs: cli.py imports every command module to build its parser
+    from ida_study.readiness import DEFAULT_PARTICIPANTS, exit_code, fetch_health, render, run_checks
+    from ida_study.store.settings import Settings
     from ida_study.study.protocol import ProtocolError, load_protocol
 
     overrides = {k: v for k, v in dict(db=args.db, protocol=args.protocol, weights_dir=args.weights).items()
@@ -63,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     seen = https = None
     if args.url:
         seen, https = fetch_health(args.url, cafile=str(args.cafile) if args.cafile else None)
-    checks = run_checks(settings, protocol, seen=seen, https=https, participants=args.participants)
+    checks = run_checks(settings, protocol, seen=seen, https=https, participants=args.participants or DEFAULT_PARTICIPANTS)
     if args.json:
         print(json.dumps([c.as_dict() for c in checks], indent=2))
     else:

@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Check the protocol and weights, print the links, then serve until interrupted."""
-    from ida_study.app.config import Settings
+    # loaded when this command runs: cli.py imports every command module to build its parser
+    from ida_study.store.settings import Settings
     from ida_study.study.protocol import ProtocolError, load_protocol
 
     overrides = {k: v for k, v in dict(protocol=args.protocol, db=args.db, host=args.host, port=args.port,
@@ -47,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     sim = None  # a pilot-only protocol: the app opens one without weights if they are missing
     assisted = sorted({c.mode for c in protocol.conditions} - {"pilot"})
     if assisted:
+        # loaded when this command runs: cli.py imports every command module to build its parser
         from ida_study.app.main import simulation_for
 
         try:
@@ -65,6 +67,7 @@ def production_ready(settings, protocol) -> bool:
     """``--production``: the readiness check, printed; False (with each error on stderr) on an error.
     The https check can only be made from a request through the proxy: here it is a warning until
     `ida-study check --url` or the dashboard's panel makes it."""
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.readiness import exit_code, render, run_checks
 
     checks = run_checks(settings, protocol)
@@ -83,8 +86,9 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     import uvicorn
     from sqlalchemy.engine import make_url
 
+    # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
-    from ida_study.app.migrations import SchemaError
+    from ida_study.store.migrations import SchemaError
     from ida_study.study.setup import startup_message
 
     shown = make_url(settings.db).render_as_string(hide_password=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel
 
+from ida_study.app.deps import Study
 from ida_study.app.http import AUTH_ERRORS
 from ida_study.app.routes.admin import require_admin
 from ida_study.readiness import DEFAULT_PARTICIPANTS, SeenRequest, exit_code, run_checks
@@ -54,8 +55,8 @@ def health(request: Request) -> HealthOut:
 
 @router.get("/api/admin/readiness", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS,
             response_model=ReadinessOut)
-def readiness(request: Request, participants: int = Query(DEFAULT_PARTICIPANTS, ge=1, le=1_000_000)) -> ReadinessOut:
-    study = request.app.state.study
+def readiness(request: Request, study: Study,
+              participants: int = Query(DEFAULT_PARTICIPANTS, ge=1, le=1_000_000)) -> ReadinessOut:
     # The weights were loaded (or found missing) when the server started: presence is checked here,
     # not a second load of every network in a request of the running server.
     checks = run_checks(study.settings, study.protocol, seen=seen_request(request, "this dashboard request"),

@@ -7,14 +7,12 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
-if TYPE_CHECKING:
-    from ida_study.app.migrations import SchemaChange
+from ida_study.store.migrations import SchemaChange, ensure_schema
 
 
 class Base(DeclarativeBase):
@@ -46,11 +44,8 @@ def init_db(engine: Engine) -> SchemaChange:
     """Create or upgrade the database's tables by the shipped migrations (never ``create_all``).
 
     Returns the `SchemaChange`; raises `SchemaError` for a database newer than this software or
-    one that is not a study database. See `ida_study.app.migrations.ensure_schema`.
+    one that is not a study database. See `ida_study.store.migrations.ensure_schema`.
     """
-    # imported here: the migrations' env imports the models, which import this module (Base)
-    from ida_study.app.migrations import ensure_schema
-
     return ensure_schema(engine)
 
 
