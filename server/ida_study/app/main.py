@@ -24,7 +24,7 @@ from ida_study.app.game.hub import GameHub
 from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.routes import admin, game, participant
+from ida_study.app.routes import admin, game, participant, readiness
 from ida_study.control import Controller, load_controller
 from ida_study.store.db import init_db, make_engine
 from ida_study.store.settings import Settings
@@ -67,7 +67,7 @@ def open_simulation(settings: Settings, controller: Controller | Simulation | No
 
 
 def install_study(app: FastAPI, study: StudyContext) -> None:
-    """Mount the participant and admin routes of ``study`` on ``app`` (with the security headers
+    """Mount the participant, admin and readiness routes of ``study`` on ``app`` (with the security headers
     and error answers of app/http.py); the routes' ``Study`` dependency finds it on ``app.state``."""
     http.install(app)
     app.state.study = study
@@ -75,6 +75,7 @@ def install_study(app: FastAPI, study: StudyContext) -> None:
         app.state.engine = study.engine
     app.include_router(participant.router)
     app.include_router(admin.router)
+    app.include_router(readiness.router)  # /api/health and the admin's readiness check
 
 
 def create_app(
