@@ -98,11 +98,11 @@ def test_a_token_in_the_url_signs_nobody_in(tmp_path: Path) -> None:
 
 
 def test_an_expired_session_is_refused(tmp_path: Path) -> None:
-    app, study = make_app(tmp_path, admin_session_s=0.5)
+    app, study = make_app(tmp_path, admin_session_s=60)  # long enough for a loaded machine; expiry is set below
     client = client_for(app)
     assert client.post("/admin/login", data={"token": ADMIN}).status_code == 303
     assert client.get("/api/admin/overview").status_code == 200
-    with study.sessions() as session, session.begin():  # as if the half second had passed
+    with study.sessions() as session, session.begin():  # as if the minute had passed
         row = session.scalars(select(AdminSession)).one()
         row.expires_at = row.created_at
     r = client.get("/admin")
