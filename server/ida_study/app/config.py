@@ -37,3 +37,8 @@ class Settings(BaseSettings):
     # one batched decision per tick for its own sessions, and all compute at once. 2 suits this
     # 2-core machine (docs/results/load.md); 1 batches every session in one decision.
     inference_workers: int = Field(default=2, ge=1, le=16)
+    # Several servers on one database (app/nodes.py, docs/deploy.md): this server's node name
+    # (default "<host name>:<port>"), and how often it writes its heartbeat; a node not heard from
+    # for 3 intervals is stale, and the others close its open games (as aborted) and take them over.
+    node: str | None = Field(default=None, min_length=1, max_length=200)
+    heartbeat_s: float = Field(default=2.0, gt=0, le=300)

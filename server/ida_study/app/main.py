@@ -8,6 +8,7 @@ Routers are included below, one line each.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from contextlib import asynccontextmanager
 
@@ -19,9 +20,9 @@ from ida_study.app import http
 from ida_study.app.config import Settings
 from ida_study.app.db import init_db, make_engine
 from ida_study.app.game.hub import BlockSource, GameHub
-from ida_study.app.game.recovery import recover
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
+from ida_study.app.nodes import NodeRegistry, cancel, default_node_name
 from ida_study.app.routes import game
 from ida_study.control import Controller, load_controller
 
@@ -84,17 +85,30 @@ def create_app(
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.torch_threads)  # inference runs in the tick; leave cores to I/O
-        recover(engine)  # rows an unclean stop left open, closed before the first connection
+        study_ctx = getattr(app.state, "study", None)
+        nodes = NodeRegistry(engine, settings.node or default_node_name(settings.port), settings.port,
+                             settings.heartbeat_s, salt=study_ctx.salt if study_ctx is not None else None)
+        nodes.register()  # NodeError: the name is a live server's, or the salt differs from the others'
+        app.state.nodes = nodes
+        # rows an unclean stop left open (this node's last life, stale nodes), closed before the first connection
+        nodes.recover_at_start()
         writer = GameWriter(engine).start()
         sim, owned = open_simulation(settings, controller)
         hub = GameHub(writer, sim, blocks, outcome_s=outcome_s)
+        hub.nodes = nodes
         app.state.hub = hub
         hub.start()
+        heartbeat = asyncio.get_running_loop().create_task(nodes.run(hub), name="ida-node-heartbeat")
         try:
             yield
         finally:
+            await cancel(heartbeat)
             await hub.stop()
             writer.stop()
+            try:
+                nodes.stop(nodes.health(hub))
+            except Exception:  # the database is gone: the others will see this node stale
+                log.exception("could not mark node %s stopped", nodes.name)
             engine.dispose()
             if owned:
                 sim.close()

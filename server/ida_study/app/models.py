@@ -5,7 +5,9 @@ participants; a Participant (token, assigned order, seed, journey state); their 
 between journey states; Connections (websocket sessions, for disconnect logs); Blocks and their
 Episodes; every Step of every episode; Answers to questionnaire items; PageVisits (time on each
 page of the study flow); QualityEvents (hidden tab, unfocused window, round-trip times: the
-data-quality signals); DataDeletions (the audit of deleted participant data, without personal data); AdminSessions of the researchers signed in to the dashboard.
+data-quality signals); DataDeletions (the audit of deleted participant data, without personal data); AdminSessions of the researchers signed in to the dashboard;
+the Nodes (``ida-study serve`` processes) sharing the database, which own the connections and
+episodes they run (app/nodes.py).
 """
 
 from __future__ import annotations
@@ -140,6 +142,8 @@ class Connection(Base):
     __tablename__ = "connections"
     id: Mapped[int] = mapped_column(primary_key=True)
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
+    # The server (Node) that runs it; NULL for connections made before revision 0005.
+    node_id: Mapped[int | None] = mapped_column(ForeignKey("nodes.id"), index=True)
     opened_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     close_reason: Mapped[str | None] = mapped_column(Text)
@@ -184,6 +188,8 @@ class Episode(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id"), index=True)
     block_id: Mapped[int] = mapped_column(ForeignKey("blocks.id"), index=True)
+    # The server (Node) that ran it; NULL for episodes played before revision 0005.
+    node_id: Mapped[int | None] = mapped_column(ForeignKey("nodes.id"), index=True)
     index_in_block: Mapped[int] = mapped_column(Integer)  # counts completed episodes; aborted ones repeat it
     is_practice: Mapped[bool] = mapped_column(Boolean, default=False)
     condition_id: Mapped[str] = mapped_column(String(100))
@@ -304,3 +310,27 @@ class AdminSession(Base):
     expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     user_agent: Mapped[str | None] = mapped_column(Text)
+
+
+class Node(Base):
+    """One ``ida-study serve`` process on this database (app/nodes.py), by its name (``--node``).
+
+    A restarted node keeps its row: ``started_at`` and ``pid`` are its current life's. It writes
+    ``heartbeat_at`` (the database's clock) every ``heartbeat_s``; a node not heard from for 3
+    intervals is *stale*, and another node closes its open connections and episodes (as aborted).
+    ``health`` is its game's summary at the last heartbeat (sessions, lanes, late ticks).
+    ``salt_check`` is a fingerprint of its pseudonym salt: every node of a study must use the same.
+    """
+
+    __tablename__ = "nodes"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    host: Mapped[str] = mapped_column(String(255))  # the machine's host name
+    pid: Mapped[int] = mapped_column(Integer)
+    port: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    heartbeat_s: Mapped[float] = mapped_column(Float)
+    stopped_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # a clean stop
+    health: Mapped[dict | None] = mapped_column(JSON)
+    salt_check: Mapped[str | None] = mapped_column(String(64))

@@ -21,6 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--db", help="SQLAlchemy database URL (default: sqlite:///ida_study.db in the working directory)")
     p.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8000)")
+    p.add_argument("--node", help="this server's name among the servers sharing the database (default "
+                   "<host name>:<port>; IDA_STUDY_NODE); docs/deploy.md")
+    p.add_argument("--heartbeat", type=float, metavar="SECONDS",
+                   help="how often this node writes its heartbeat (default 2; stale after 3 missed)")
     p.add_argument("--weights", type=Path, help="folder with expert.pt and copilot.pt (default: the shipped weights)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.set_defaults(func=run)
@@ -32,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
     from ida_study.study.protocol import ProtocolError, load_protocol
 
     overrides = {k: v for k, v in dict(protocol=args.protocol, db=args.db, host=args.host, port=args.port,
-                                       weights_dir=args.weights).items() if v is not None}
+                                       weights_dir=args.weights, node=args.node,
+                                       heartbeat_s=args.heartbeat).items() if v is not None}
     settings = Settings(**overrides)
     try:
         protocol, _text, _digest = load_protocol(settings.protocol)
@@ -77,6 +82,10 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
     print(app.state.schema.describe(shown).replace("database ", "database: ", 1), flush=True)
+    from ida_study.app.nodes import default_node_name
+
+    print(f"node: {settings.node or default_node_name(settings.port)} (heartbeat every {settings.heartbeat_s:g} s; "
+          "several servers on one PostgreSQL database: docs/deploy.md)", flush=True)
     n = settings.inference_workers
     where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
              else "the server process")

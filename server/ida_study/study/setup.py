@@ -15,16 +15,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fastapi import FastAPI
-from sqlalchemy import select
+from sqlalchemy import select, text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from ida_study.app.config import Settings
-from ida_study.app.db import init_db, session_factory, transaction
+from ida_study.app.db import begin_write, init_db, session_factory, transaction
 from ida_study.app.models import ProtocolVersion
 from ida_study.study.links import open_link_for, preview_links_for
 from ida_study.study.privacy import load_salt
 from ida_study.study.protocol import Protocol, load_protocol
+
+# PostgreSQL advisory lock key held while a starting server registers the protocol and its links
+# ("ida-st" in ASCII), so servers starting at once make one version and one open link.
+_PG_STUDY_LOCK_KEY = 0x6964612D7374
 
 
 @dataclass
@@ -115,6 +119,10 @@ def open_study(settings: Settings, engine: Engine) -> StudyContext:
     init_db(engine)
     factory = session_factory(engine)
     with transaction(factory) as session:
+        # several servers starting at once on one database register the protocol and its links once
+        begin_write(session)
+        if engine.dialect.name == "postgresql":
+            session.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_STUDY_LOCK_KEY})
         version, protocol, _created = register_protocol(session, settings.protocol)
         open_link_for(session, version)
         version_id = version.id

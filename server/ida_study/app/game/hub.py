@@ -60,6 +60,7 @@ from ida_study.study.blockspec import BlockSpec
 
 if TYPE_CHECKING:
     from ida_study.app.game.sim import Simulation
+    from ida_study.app.nodes import NodeRegistry
 
 log = logging.getLogger("ida_study.game")
 
@@ -254,6 +255,8 @@ class GameHub:
         self._ticks: set[asyncio.Task] = set()
         self._deferred: dict[int, list[_Client]] = {}  # per lane: disconnects to finish once its tick is published
         self._closes: dict[int, list[int]] = {}  # per lane: simulator keys of sessions gone, for the next request
+        # Several servers on one database (app/nodes.py): this node, which owns the rows it opens.
+        self.nodes: NodeRegistry | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
@@ -404,11 +407,19 @@ class GameHub:
         if looked_up is None:
             return
         participant_id, spec = looked_up
+        if self.nodes is not None and participant_id not in self.clients:
+            holder = await self.nodes.take_over(participant_id, self.writer)  # another node's games
+            if holder is not None:
+                await self._refuse(ws, CLOSE_REPLACED, "replaced",
+                                   f"this study's game is open in another tab or window (on server {holder})")
+                return
+        node_id = self.nodes.id if self.nodes is not None else None
         old = self.clients.get(participant_id)
         if old is not None:  # a second tab or a reconnect before the old socket noticed the drop
             old.outbox.close(CLOSE_REPLACED, "replaced by a newer connection")
             self._detach(old, "replaced by a newer connection")
-        connection_id = await self.writer.call(open_connection(participant_id, ws.headers.get("user-agent")))
+        connection_id = await self.writer.call(open_connection(participant_id, ws.headers.get("user-agent"),
+                                                                     node_id))
         block_id, completed, aborted = await self.writer.call(open_block(participant_id, spec))
         if participant_id in self.clients:  # yet another connection arrived while we waited
             await ws.close(CLOSE_REPLACED, "replaced by a newer connection")
@@ -425,6 +436,7 @@ class GameHub:
         session = GameSession(participant_id, spec, block_id, completed, self.writer, outbox.send, finish,
                               outcome_s=self.outcome_s)
         session.set_lane(session.key % self.lanes, self.lanes)
+        session.node_id = node_id
         client = _Client(session, outbox, connection_id)
         self.clients[participant_id] = client
         sender = asyncio.get_running_loop().create_task(outbox.run())
@@ -566,6 +578,12 @@ class GameHub:
         self._wake.set()
         self.writer.submit(close_connection(client.connection_id, client.reason))
         log.info("participant %s disconnected: %s", client.session.participant_id, client.reason)
+
+    def drop_all(self, reason: str) -> None:
+        """Close every connection (each open episode stored as aborted); the clients reconnect."""
+        for client in list(self.clients.values()):
+            client.outbox.close(CLOSE_ERROR, reason[:120])
+            self._detach(client, reason)
 
     def _fail(self, s: GameSession, detail: str) -> None:
         client = self.clients.get(s.participant_id)

@@ -77,6 +77,8 @@ class GameSession:
     bookkeeping, its database rows and the messages to the client.
     """
 
+    node_id: int | None = None  # the server node running it (app/nodes.py), stamped on its episodes
+
     def __init__(
         self,
         participant_id: int,
@@ -155,6 +157,7 @@ class GameSession:
         fields = dict(
             participant_id=self.participant_id,
             block_id=self.block_id,
+            node_id=self.node_id,
             index_in_block=self.completed,
             is_practice=spec.kind == "practice",
             condition_id=spec.condition_id,
@@ -314,9 +317,10 @@ def open_block(participant_id: int, spec: BlockSpec) -> Callable[[Session], tupl
     return job
 
 
-def open_connection(participant_id: int, user_agent: str | None) -> Callable[[Session], int]:
+def open_connection(participant_id: int, user_agent: str | None,
+                    node_id: int | None = None) -> Callable[[Session], int]:
     def job(session: Session) -> int:
-        conn = Connection(participant_id=participant_id, user_agent=user_agent)
+        conn = Connection(participant_id=participant_id, user_agent=user_agent, node_id=node_id)
         session.add(conn)
         session.flush()
         return conn.id
