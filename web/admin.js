@@ -94,7 +94,27 @@ function render(o) {
       cell(q.connected ? pill("connected", "ok") : pill("no", "")), cell(ago(q.last_seen_at, o.now)), cell(q.order_index, "num")];
     return tr;
   }));
+  renderNodes(o.nodes || [], o.this_node);
   for (const [i, tr] of [...$("#participants tbody").children].entries()) tr.dataset.participant = o.participants[o.participants.length - 1 - i].id;
+}
+
+function percent(x) { return x === null || x === undefined ? "—" : `${(100 * x).toFixed(2)} %`; }
+
+/** The servers sharing the database (any node's dashboard shows them all). */
+function renderNodes(nodes, thisNode) {
+  const kind = { alive: "ok", stale: "bad", stopped: "" };
+  const alive = nodes.filter((n) => n.status === "alive").length;
+  $("#nodes-summary").textContent = nodes.length ? `${alive} of ${nodes.length} alive` : "";
+  fill($("#nodes tbody"), nodes.map((n) => {
+    const h = n.health || {};
+    const name = document.createElement("span");
+    name.textContent = n.name + (n.name === thisNode ? " (this one)" : "");
+    return [cell(name), cell(pill(n.status, kind[n.status])), cell(`${n.heartbeat_age_s.toFixed(1)} s ago (every ${n.heartbeat_s} s)`),
+      cell(n.participants_connected, "num"), cell(h.sessions ?? "—", "num"), cell(h.lanes ?? "—", "num"),
+      cell(percent(h.recent_late_fraction), "num"), cell(`${percent(h.late_fraction)}${h.ticks ? ` of ${h.ticks}` : ""}`, "num"),
+      cell(new Date(n.started_at).toLocaleString()), cell(`${n.host}:${n.port}, pid ${n.pid}`, "mono")];
+  }));
+  for (const [i, tr] of [...$("#nodes tbody").children].entries()) { tr.dataset.node = nodes[i].name; tr.dataset.status = nodes[i].status; }
 }
 
 async function showVersion(id) {

@@ -20,6 +20,7 @@ COMMANDS = [
     "ida_study.commands.serve",  # ida-study serve
     "ida_study.commands.bots",  # ida-study bots
     "ida_study.commands.db",  # ida-study db upgrade|current|history
+    "ida_study.commands.deploy",  # ida-study deploy nginx
 ]
 
 

@@ -8,7 +8,8 @@ dashboard session (a random id; `AdminSession` keeps its hash and expiry). Missi
     GET  /admin/login                             the sign-in form (a token in the URL signs nobody in)
     POST /admin/login                             form field token → new session cookie → /admin
     POST /admin/logout                            revokes the session
-    GET  /api/admin/overview                      protocol, versions, links, per-order counts, participants
+    GET  /api/admin/overview                      protocol, versions, links, per-order counts, participants, nodes
+    GET  /api/admin/nodes                         every server node on the database: alive/stale, heartbeat, health
     GET  /api/admin/participants/{id}             one participant's transitions, blocks, episodes, answers
     GET  /api/admin/versions/{id}                 one protocol version's full text
     POST /api/admin/participants/{id}/exclude     {"reason": "..."}
@@ -54,6 +55,7 @@ from ida_study.app.models import (
     ProtocolVersion,
     Transition,
 )
+from ida_study.app.nodes import nodes_view
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import ExportOptions, export_zip
 from ida_study.study import journey
@@ -331,6 +333,7 @@ def overview(request: Request) -> JSONResponse:
                    for cid, link in previews.items() if cid is None or cid in {c.id for c in protocol.conditions}]
         participants = _participant_rows(session, study, now)
         fill = order_fill(session, protocol, study.settings.stale_after_s, now)
+        nodes = nodes_view(session)
     label = {c.id: c.label for c in protocol.conditions}
     orders = [
         {"order_index": i, "conditions": order, "labels": [label[c] for c in order],
@@ -357,7 +360,23 @@ def overview(request: Request) -> JSONResponse:
         "participants": participants,
         "status_counts": dict(status_counts),
         "stale_after_s": study.settings.stale_after_s,
+        "nodes": nodes,
+        "this_node": _this_node(request),
     }, headers={"Cache-Control": "no-store"})
+
+
+def _this_node(request: Request) -> str | None:
+    nodes = getattr(request.app.state, "nodes", None)
+    return nodes.name if nodes is not None else None
+
+
+@router.get("/api/admin/nodes", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
+def nodes(request: Request) -> JSONResponse:
+    """Every server node sharing the database (any node answers for all): name, host, port, pid,
+    status (alive / stale / stopped), heartbeat age, participants connected to it, its game health."""
+    with _study(request).sessions() as session:
+        rows = nodes_view(session)
+    return JSONResponse({"this_node": _this_node(request), "nodes": rows}, headers={"Cache-Control": "no-store"})
 
 
 @router.get("/api/admin/participants/{participant_id}", dependencies=[Depends(require_admin)],
