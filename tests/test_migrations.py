@@ -182,3 +182,49 @@ def test_read_only_commands_ask_for_an_upgrade_first(tmp_path, capsys):
     assert main(["db", "upgrade", "--db", f"sqlite:///{db}"]) == 0
     assert main(["export", "--db", f"sqlite:///{db}", "--out", str(tmp_path / "out")]) == 0
     assert (tmp_path / "out" / "page_visits.csv").exists()
+
+
+def test_0005_adds_the_nodes_with_every_row_intact(db_url, tmp_path):
+    """Revision 0005 (several servers): a 0004 study database with games in it upgrades with its
+    connections and episodes intact and owned by no node; the next start closes those left open."""
+    from ida_study.app.nodes import NodeRegistry
+
+    old, _rows_010 = _v010(db_url, tmp_path)
+    engine = make_engine(db_url)
+    with engine.begin() as conn:
+        if m.current_revision(conn) is None:
+            command.stamp(m.alembic_config(conn), "0001")
+        command.upgrade(m.alembic_config(conn), "0004")
+        conn.execute(text("INSERT INTO connections (participant_id, opened_at) "
+                          "SELECT id, created_at FROM participants WHERE status = 'active'"))
+    tables = MetaData()
+    tables.reflect(engine, only=["connections", "episodes", "steps"])
+    before = _rows(engine, tables)
+    assert before["connections"] and before["episodes"]
+    change = init_db(engine)
+    assert (change.before, change.after) == ("0004", m.head_revision())
+    new = MetaData()
+    new.reflect(engine, only=["connections", "episodes", "steps", "nodes"])
+    with engine.connect() as conn:
+        for name in ("connections", "episodes", "steps"):
+            t = new.tables[name]
+            cols = [t.c[c.name] for c in tables.tables[name].columns]
+            after = [dict(r._mapping) for r in conn.execute(select(*cols).order_by(t.c.id))]
+            assert [_plain(a) for a in after] == [_plain(b) for b in before[name]], name
+        for name in ("connections", "episodes"):
+            assert conn.scalar(text(f"SELECT count(*) FROM {name} WHERE node_id IS NOT NULL")) == 0
+        assert conn.scalar(text("SELECT count(*) FROM nodes")) == 0
+    registry = NodeRegistry(engine, "first", 8000)
+    registry.register()
+    got = registry.recover_at_start()  # rows of no node: left by a server before 0005, closed
+    assert len(got.connections) == len(before["connections"])
+    with engine.connect() as conn:
+        assert conn.scalar(text("SELECT count(*) FROM connections WHERE closed_at IS NULL")) == 0
+    if not db_url.startswith("sqlite"):  # downgrade where possible (SQLite: the backup copy)
+        with engine.begin() as conn:
+            command.downgrade(m.alembic_config(conn), "0004")
+        with engine.connect() as conn:
+            assert "nodes" not in inspect(conn).get_table_names()
+            assert "node_id" not in {c["name"] for c in inspect(conn).get_columns("episodes")}
+            assert conn.scalar(text("SELECT count(*) FROM episodes")) == len(before["episodes"])
+    engine.dispose()

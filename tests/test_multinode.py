@@ -19,7 +19,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import httpx
@@ -243,6 +243,13 @@ def test_two_nodes_behind_nginx_survive_a_node_killed_mid_episode(tmp_path, pg_u
             assert all(c.closed_at is not None for c in conns)
             taken = [c for c in conns if c.node_id == dead_id and "stopped answering" in (c.close_reason or "")]
             assert taken, conns
+            # nginx sent each participant's games to one node: the hit ones moved once, to the survivor
+            route = defaultdict(list)
+            for pid, node in conn.execute(text("SELECT participant_id, node_id FROM connections ORDER BY id")):
+                if not route[pid] or route[pid][-1] != node:
+                    route[pid].append(node)
+            assert all(r in ([dead_id], [node_ids[alive.name]], [dead_id, node_ids[alive.name]])
+                       for r in route.values()), route
             pages = conn.execute(text("SELECT DISTINCT participant_id, questionnaire, block_index FROM answers")).all()
             per = Counter(p.participant_id for p in pages)  # every questionnaire page answered by everyone
             assert len(per) == N_BOTS and len(set(per.values())) == 1, per

@@ -210,12 +210,13 @@ class NodeRegistry:
             dead = {n.id: n.name for n in session.scalars(select(Node))
                     if n.id != self.id and not is_alive(n, now)}
             got = Recovered([], [])
-            if dead:
-                got = close_rows(session, list(dead), reason=taken_over_reason(",".join(sorted(dead.values())), self.name))
-        if got.episodes or got.connections:
-            log.warning("node(s) %s stopped answering: closed their %d open connection(s) and %d open episode(s) "
-                        "(stored as aborted with their stored steps)", ", ".join(sorted(dead.values())),
-                        len(got.connections), len(got.episodes))
+            for node_id in sorted(_with_open_rows(session, list(dead))):
+                one = close_rows(session, [node_id], reason=taken_over_reason(dead[node_id], self.name))
+                got.episodes.extend(one.episodes)
+                got.connections.extend(one.connections)
+                log.warning("node %s stopped answering: closed its %d open connection(s) and %d open episode(s) "
+                            "(stored as aborted with their stored steps)", dead[node_id], len(one.connections),
+                            len(one.episodes))
         return got
 
     def claim_job(self, participant_id: int) -> Callable[[Session], tuple[str, float] | None]:
@@ -233,13 +234,13 @@ class NodeRegistry:
             dead = [n for n in holders if not is_alive(n, now)]
             if dead:
                 session.get(Participant, participant_id, with_for_update=True)  # one taker at a time
-                got = close_rows(session, [n.id for n in dead],
-                                 reason=taken_over_reason(",".join(n.name for n in dead), self.name),
-                                 where_episodes=(_episode_of(participant_id),),
+            for node in dead:
+                got = close_rows(session, [node.id], reason=taken_over_reason(node.name, self.name),
+                                 where_episodes=(Episode.participant_id == participant_id,),
                                  where_connections=(Connection.participant_id == participant_id,))
-                log.warning("participant %s reconnected from node(s) %s, which stopped answering: closed %d "
-                            "connection(s) and %d episode(s) (aborted)", participant_id,
-                            ", ".join(n.name for n in dead), len(got.connections), len(got.episodes))
+                log.warning("participant %s reconnected from node %s, which stopped answering: closed %d "
+                            "connection(s) and %d episode(s) (aborted)", participant_id, node.name,
+                            len(got.connections), len(got.episodes))
             live = [n for n in holders if is_alive(n, now)]
             return (live[0].name, stale_window(live[0]).total_seconds()) if live else None
 
@@ -310,8 +311,15 @@ class NodeRegistry:
             last_ok = now
 
 
-def _episode_of(participant_id: int):
-    return Episode.participant_id == participant_id
+def _with_open_rows(session: Session, node_ids: list[int]) -> set[int]:
+    """Those of ``node_ids`` with an open connection or episode."""
+    if not node_ids:
+        return set()
+    conns = session.scalars(select(Connection.node_id).distinct()
+                            .where(Connection.closed_at.is_(None), Connection.node_id.in_(node_ids)))
+    eps = session.scalars(select(Episode.node_id).distinct()
+                          .where(Episode.outcome.is_(None), Episode.node_id.in_(node_ids)))
+    return set(conns) | set(eps)
 
 
 async def cancel(task: asyncio.Task | None) -> None:
