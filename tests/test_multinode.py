@@ -25,6 +25,7 @@ from pathlib import Path
 import httpx
 import pytest
 import yaml
+from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium, sign_in, wait_until
 from ida_study.app.db import make_engine
 from ida_study.commands.deploy import render_nginx
 from sqlalchemy import text
@@ -134,6 +135,28 @@ class Nginx:
                 self.proc.kill()
                 self.proc.wait(10)
         self.log.close()
+
+
+def _dashboard_shows_the_nodes(url: str, dead: str, alive: str) -> None:
+    """The dashboard in Chromium, through nginx (its polls reach either node; the sign-in is a
+    database session, good on both): the servers panel lists both nodes, the dead one stale."""
+    require_chromium()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            sign_in(page, url, TOKEN)
+            wait_until(page, "document.querySelectorAll('#nodes tbody tr').length === 2", timeout_s=20)
+            rows = page.locator("#nodes tbody tr")
+            status = {rows.nth(i).get_attribute("data-node"): rows.nth(i).get_attribute("data-status")
+                      for i in range(2)}
+            assert status == {dead: "stale", alive: "alive"}, status
+            assert "stale" in page.locator(f"#nodes tbody tr[data-node='{dead}']").inner_text()
+            assert "1 of 2 alive" in page.locator("#nodes-summary").inner_text()
+        finally:
+            browser.close()
 
 
 @pytest.fixture
@@ -264,6 +287,7 @@ def test_two_nodes_behind_nginx_survive_a_node_killed_mid_episode(tmp_path, pg_u
         assert by_name[alive.name]["health"]["ticks"] > 0
         overview = admin.get("/api/admin/overview").json()
         assert {n["name"] for n in overview["nodes"]} == {"node-a", "node-b"}
+        _dashboard_shows_the_nodes(proxy.url, dead.name, alive.name)
         reconnects = sum(b["reconnects"] for r in reports for b in r["blocks"])
         assert reconnects >= 1
         print(f"\nkilled {dead.name} at {killed_at:.1f} s (participant {hit_participant} mid-episode); "

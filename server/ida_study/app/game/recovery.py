@@ -118,6 +118,6 @@ def recover(engine: Engine, node_ids: Sequence[int] | None = None, *, unowned: b
     with transaction(session_factory(engine)) as session:
         got = close_rows(session, node_ids, unowned=unowned, reason=reason)
     if got.episodes or got.connections:
-        log.warning("an unclean stop left rows open: closed %d open connection(s) and %d open episode(s) "
+        log.warning("the last stop was unclean: closed %d open connection(s) and %d open episode(s) "
                     "(stored as aborted with their stored steps)", len(got.connections), len(got.episodes))
     return got
