@@ -201,3 +201,25 @@ def test_nginx_config_is_generated_valid_and_shipped(tmp_path, capsys):
                             str(tmp_path / "error.log"), "-g", f"pid {tmp_path / 'nginx.pid'};"],
                            capture_output=True, text=True, timeout=30)
     assert check.returncode == 0, check.stderr
+
+
+def test_serve_refuses_a_node_name_a_live_server_holds(tmp_path):
+    import socket
+    import sys
+
+    db = f"sqlite:///{tmp_path / 'study.db'}"
+    add_participants(db, 1)
+    engine = make_engine(db)
+    with transaction(session_factory(engine)) as s:
+        _node(s, "taken", age_s=0.0, heartbeat_s=60.0, host="the-other-box", pid=77)
+    engine.dispose()
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("IDA_STUDY_")}
+    env["IDA_STUDY_INFERENCE"] = "thread"
+    out = subprocess.run([sys.executable, "-m", "ida_study.cli", "serve", "--db", db, "--node", "taken", "--port",
+                          str(port), "--protocol", str(REPO / "tests" / "protocols" / "legacy_demo.yaml")],
+                         capture_output=True, text=True, timeout=180, env=env, cwd=tmp_path)
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "cannot join the database's servers: the node name 'taken' is in use by a live server" in out.stderr

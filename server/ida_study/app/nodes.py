@@ -144,13 +144,7 @@ class NodeRegistry:
                 begin_write(session)
                 now = db_now(session)
                 row = session.scalars(select(Node).where(Node.name == self.name).with_for_update()).first()
-                if row is not None and is_alive(row, now) and not (row.host == self.host and not _pid_running(row.pid)) \
-                        and not (row.host == self.host and row.pid == self.pid):
-                    age = (now - as_utc(row.heartbeat_at)).total_seconds()
-                    raise NodeError(f"the node name {self.name!r} is in use by a live server (host {row.host}, "
-                                    f"pid {row.pid}, heartbeat {age:.1f} s ago): give each server its own "
-                                    "--node NAME (or IDA_STUDY_NODE)")
-                self._check_salt(session)
+                self._check(session, row, now)
                 if row is None:
                     row = Node(name=self.name)
                     session.add(row)
@@ -166,7 +160,19 @@ class NodeRegistry:
         self._beat = _Beat(at=time.monotonic())
         return self.id
 
-    def _check_salt(self, session: Session) -> None:
+    def check(self) -> None:
+        """What `register` refuses, checked without writing (`ida-study serve` says it before starting)."""
+        with self.factory() as session:
+            row = session.scalars(select(Node).where(Node.name == self.name)).first()
+            self._check(session, row, db_now(session))
+
+    def _check(self, session: Session, row: Node | None, now: datetime) -> None:
+        if row is not None and is_alive(row, now) and not (row.host == self.host and not _pid_running(row.pid)) \
+                and not (row.host == self.host and row.pid == self.pid):
+            age = (now - as_utc(row.heartbeat_at)).total_seconds()
+            raise NodeError(f"the node name {self.name!r} is in use by a live server (host {row.host}, "
+                            f"pid {row.pid}, heartbeat {age:.1f} s ago): give each server its own "
+                            "--node NAME (or IDA_STUDY_NODE)")
         if self.salt_check is None:
             return
         others = session.execute(select(Node.name, Node.salt_check)

@@ -76,15 +76,21 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     except SchemaError as exc:
         print(f"ida-study serve: cannot use the database {shown}: {exc}", file=sys.stderr)
         return 2
+    from ida_study.app.nodes import NodeError, NodeRegistry, default_node_name
+
+    node = settings.node or default_node_name(settings.port)
+    try:  # what the start would refuse (the name of a live server, another salt), said plainly now
+        NodeRegistry(app.state.engine, node, settings.port, settings.heartbeat_s, salt=app.state.study.salt).check()
+    except NodeError as exc:
+        print(f"ida-study serve: cannot join the database's servers: {exc}", file=sys.stderr)
+        return 2
     host_for_url = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{host_for_url}:{settings.port}"
     print(startup_message(app.state.study, base), flush=True)
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
     print(app.state.schema.describe(shown).replace("database ", "database: ", 1), flush=True)
-    from ida_study.app.nodes import default_node_name
-
-    print(f"node: {settings.node or default_node_name(settings.port)} (heartbeat every {settings.heartbeat_s:g} s; "
+    print(f"node: {node} (heartbeat every {settings.heartbeat_s:g} s; "
           "several servers on one PostgreSQL database: docs/deploy.md)", flush=True)
     n = settings.inference_workers
     where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
