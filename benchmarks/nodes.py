@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "bots": args.bots, "nodes": args.nodes, "completed": completed,
         "bots_ok": sum(r["error"] is None and bool(r["completion_code"]) for r in reports),
-        "wall_s": round(wall, 1), "killed": killed, "served": served,
+        "wall_s": round(wall, 1), "loadavg_1min": round(os.getloadavg()[0], 2), "killed": killed, "served": served,
         "aborted": [{"episode": i, "steps": s} for i, s, _e, _l in aborted],
         "interrupted_s": [round(g, 1) for g in gaps], "duplicated_steps": dup,
         "reconnects": sum(b["reconnects"] for r in reports for b in r["blocks"]),
@@ -183,11 +183,12 @@ def markdown(res: dict, command: str) -> str:
              f"Command: `{command}`", "",
              f"Run {datetime.now(UTC):%Y-%m-%d %H:%M} UTC on {platform.node()} ({os.cpu_count()} cores, "
              f"{platform.python_version()}); the nodes, nginx, PostgreSQL (durability off) and the bots all on "
-             "this machine; it was shared with other work (see docs/deploy.md).", "",
+             "this machine, shared with other work (see docs/deploy.md).", "",
              "| what | value |", "| --- | --- |",
              f"| bots completed | {res['bots_ok']} / {res['bots']} (participants completed in the database: "
              f"{res['completed']}) |",
-             f"| wall time, first bot to last completion | {res['wall_s']} s (slowest bot {res['bot_seconds_max']} s) |",
+             f"| `ida-study bots` start to exit (with its start-up) | {res['wall_s']} s (slowest bot {res['bot_seconds_max']} s) |",
+             f"| machine load average (1 min) at the end | {res['loadavg_1min']} |",
              f"| participants served per node | {', '.join(f'{k}: {v}' for k, v in sorted(res['served'].items()))} |"]
     if res["killed"]:
         lines += [f"| node killed (SIGKILL, mid-episode) | {res['killed']['node']} at {res['killed']['at_s']} s |",
