@@ -159,11 +159,15 @@ def test_the_app_registers_beats_and_stops_as_a_node(tmp_path):
     with TestClient(app):
         import time
 
-        time.sleep(0.7)
-        with session_factory(app.state.engine)() as s:
-            row = s.scalars(select(Node)).one()
-            assert (row.name, row.stopped_at, row.pid) == ("solo", None, os.getpid())
-            assert row.health is not None and row.health["lanes"] >= 1 and row.health["sessions"] == 0
+        deadline = time.monotonic() + 20
+        while True:  # the first heartbeat brings the health
+            with session_factory(app.state.engine)() as s:
+                row = s.scalars(select(Node)).one()
+            if row.health is not None or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert (row.name, row.stopped_at, row.pid) == ("solo", None, os.getpid())
+        assert row.health is not None and row.health["lanes"] >= 1 and row.health["sessions"] == 0
     engine = make_engine(settings.db)
     with session_factory(engine)() as s:
         assert s.scalars(select(Node)).one().stopped_at is not None

@@ -123,8 +123,14 @@ def render_nginx(nodes: list[str], *, listen: str = "80", server_name: str = "_"
 {ind}        proxy_send_timeout 1h;
 {ind}    }}
 
+{ind}    # the data download takes a while on a big study
+{ind}    location = /api/admin/export.zip {{{proxy}
+{ind}        proxy_read_timeout 10m;
+{ind}    }}
+
+{ind}    # pages and API calls: a node that does not answer within 30 s counts as failed
 {ind}    location / {{{proxy}
-{ind}        proxy_read_timeout 120s;  # an export download takes a while on a big study
+{ind}        proxy_read_timeout 30s;
 {ind}    }}
 {ind}}}
 """
