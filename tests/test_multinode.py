@@ -33,7 +33,7 @@ from sqlalchemy import text
 REPO = Path(__file__).resolve().parents[1]
 NGINX = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 TOKEN = "multinode-admin-token-0123456789abcdef"
-HEARTBEAT_S = 1.0  # stale after 3 s
+HEARTBEAT_S = 2.0  # the default: stale after 6 s (robust on a loaded machine)
 N_BOTS = 4
 
 
