@@ -139,7 +139,11 @@ class Nginx:
 
 def _dashboard_shows_the_nodes(url: str, dead: str, alive: str) -> None:
     """The dashboard in Chromium, through nginx (its polls reach either node; the sign-in is a
-    database session, good on both): the servers panel lists both nodes, the dead one stale."""
+    database session, good on both): the servers panel lists both nodes, the dead one stale.
+    Without Chromium only this part is left out (under CI it fails, as every browser check)."""
+    if shutil.which(CHROMIUM) is None and not os.environ.get("CI"):
+        print(f"\n{CHROMIUM} not installed: the dashboard's servers panel was not checked in a browser")
+        return
     require_chromium()
     from playwright.sync_api import sync_playwright
 
