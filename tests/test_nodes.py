@@ -18,7 +18,7 @@ from ida_study.app.db import make_engine, session_factory, transaction
 from ida_study.app.game.recovery import UNCLEAN_STOP
 from ida_study.app.game.writer import GameWriter
 from ida_study.app.models import Block, Connection, Episode, Node
-from ida_study.app.nodes import NodeError, NodeRegistry, db_now, nodes_view
+from ida_study.app.nodes import NodeError, NodeRegistry, db_now, nodes_view, participants_on_nodes
 from ida_study.cli import main
 from ida_study.commands.deploy import render_nginx
 from sqlalchemy import select, update
@@ -68,6 +68,8 @@ def test_a_node_closes_only_what_cannot_be_live(db_url):
     got = registry.recover_at_start()
     assert len(got.episodes) == 3 and len(got.connections) == 3
     assert _state(engine, *games["live"]) == (None, None)  # a live node's game is left alone
+    with session_factory(engine)() as s:
+        assert participants_on_nodes(s) == {people[0]: "live"}  # the dashboard's "on live"
     for which in ("stale", "mine", "none"):
         assert _state(engine, *games[which]) == ("aborted", UNCLEAN_STOP), which
 

@@ -91,7 +91,7 @@ function render(o) {
     for (const f of q.flags || []) { flags.append(pill(f, "warn")); flags.append(" "); }
     const tr = [cell(id), cell(q.external_id || ""), cell(status), cell(flags),
       cell(q.page || q.state), cell(block), cell(eps, "num"), cell(outs),
-      cell(q.connected ? pill("connected", "ok") : pill("no", "")), cell(ago(q.last_seen_at, o.now)), cell(q.order_index, "num")];
+      cell(q.connected ? pill(q.node ? `on ${q.node}` : "connected", "ok") : pill("no", "")), cell(ago(q.last_seen_at, o.now)), cell(q.order_index, "num")];
     return tr;
   }));
   renderNodes(o.nodes || [], o.this_node);

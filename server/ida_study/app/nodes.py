@@ -357,3 +357,10 @@ def nodes_view(session: Session) -> list[dict]:
             "health": n.health,
         })
     return out
+
+
+def participants_on_nodes(session: Session) -> dict[int, str]:
+    """participant id -> the name of the node holding their open game connection."""
+    rows = session.execute(select(Connection.participant_id, Node.name).join(Node, Node.id == Connection.node_id)
+                           .where(Connection.closed_at.is_(None)).order_by(Connection.id)).all()
+    return dict(rows)

@@ -55,7 +55,7 @@ from ida_study.app.models import (
     ProtocolVersion,
     Transition,
 )
-from ida_study.app.nodes import nodes_view
+from ida_study.app.nodes import nodes_view, participants_on_nodes
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import ExportOptions, export_zip
 from ida_study.study import journey
@@ -334,6 +334,9 @@ def overview(request: Request) -> JSONResponse:
         participants = _participant_rows(session, study, now)
         fill = order_fill(session, protocol, study.settings.stale_after_s, now)
         nodes = nodes_view(session)
+        on_node = participants_on_nodes(session)
+        for row in participants:
+            row["node"] = on_node.get(row["id"])  # the server node running their game now, if any
     label = {c.id: c.label for c in protocol.conditions}
     orders = [
         {"order_index": i, "conditions": order, "labels": [label[c] for c in order],
