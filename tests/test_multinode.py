@@ -26,8 +26,8 @@ import httpx
 import pytest
 import yaml
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium, sign_in, wait_until
-from ida_study.app.db import make_engine
 from ida_study.commands.deploy import render_nginx
+from ida_study.store.db import make_engine
 from sqlalchemy import text
 
 REPO = Path(__file__).resolve().parents[1]

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import pytest
 from game_support import add_participants
-from ida_study.app.db import make_engine, session_factory, transaction
 from ida_study.app.game.recovery import UNCLEAN_STOP
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.models import Block, Connection, Episode, Node
 from ida_study.app.nodes import NodeError, NodeRegistry, db_now, nodes_view, participants_on_nodes
 from ida_study.cli import main
 from ida_study.commands.deploy import render_nginx
+from ida_study.store.db import make_engine, session_factory, transaction
+from ida_study.store.models import Block, Connection, Episode, Node
 from sqlalchemy import select, update
 
 REPO = Path(__file__).resolve().parents[1]

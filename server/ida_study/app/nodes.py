@@ -30,21 +30,29 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from ida_study.app.db import begin_write, session_factory, transaction
 from ida_study.app.game.recovery import Recovered, close_rows, recover
-from ida_study.app.models import Connection, Episode, Node, Participant
+from ida_study.app.game.writer import GameWriter
+from ida_study.store.db import begin_write, session_factory, transaction
+from ida_study.store.models import Connection, Episode, Node, Participant
 from ida_study.study.assignment import as_utc
 
-if TYPE_CHECKING:
-    from ida_study.app.game.hub import GameHub
-    from ida_study.app.game.writer import GameWriter
+
+class GameView(Protocol):
+    """What the heartbeat reads of the game hub (app/game/hub.py), and its one action."""
+
+    stats: Any  # TickStats: ticks, late_ticks, session_steps, skipped_steps
+    clients: dict
+    lanes: int
+    writer: GameWriter
+
+    def drop_all(self, reason: str) -> None: ...
 
 log = logging.getLogger("ida_study.nodes")
 
@@ -271,7 +279,7 @@ class NodeRegistry:
                 return name
             await asyncio.sleep(POLL_S)
 
-    def health(self, hub: GameHub) -> dict:
+    def health(self, hub: GameView) -> dict:
         """The game's health for the heartbeat: sessions, lanes, late ticks (since start and since the
         last heartbeat), steps, the writer's rows and errors. Cheap: counters only."""
         st = hub.stats
@@ -294,7 +302,7 @@ class NodeRegistry:
             "pid": self.pid,
         }
 
-    async def run(self, hub: GameHub) -> None:
+    async def run(self, hub: GameView) -> None:
         """The heartbeat loop (an asyncio task on the game's loop: a stuck loop stops the heartbeat)."""
         last_ok = time.monotonic()
         while True:
