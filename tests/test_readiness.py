@@ -11,6 +11,7 @@ import secrets
 import shutil
 import subprocess
 import sys
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
@@ -33,8 +34,9 @@ from ida_study.readiness import (
     token_bits,
     weights_check,
 )
-from ida_study.store.db import init_db, make_engine
+from ida_study.store.db import init_db, make_engine, session_factory, transaction
 from ida_study.store.migrations import ensure_schema, head_revision
+from ida_study.store.models import Node
 from ida_study.store.settings import PACKAGE_DIR, Settings
 from ida_study.study.protocol import load_protocol
 from sqlalchemy import text
@@ -288,3 +290,33 @@ def test_run_checks_on_the_old_fixture(tmp_path):
     checks = {c.name: c for c in run_checks(settings, _protocol(), load_weights=False)}
     assert checks["migrations"].level == "warning" and checks["database"].level == "ok"
     assert checks["disk"].level == "ok" and checks["weights"].level == "ok"
+
+
+def test_sqlite_shared_by_live_nodes_is_an_error(tmp_path):
+    """The database check counts the servers on the database from its nodes table (migration 0005):
+    live ones besides the server checked; stale and stopped nodes do not count."""
+    db = f"sqlite:///{tmp_path / 's.db'}"
+    engine = make_engine(db)
+    init_db(engine)
+    now = datetime.now(UTC)
+
+    def node(name: str, age_s: float, stopped: bool = False) -> Node:
+        return Node(name=name, host="h", pid=1, port=8000, started_at=now, heartbeat_at=now - timedelta(seconds=age_s),
+                    heartbeat_s=2.0, stopped_at=now if stopped else None)
+
+    with transaction(session_factory(engine)) as s:
+        s.add_all([node("node-a", 0), node("node-old", 600), node("node-done", 0, stopped=True)])
+    settings = Settings(db=db, admin_token=STRONG)
+
+    def database(**kw) -> Check:
+        return {c.name: c for c in run_checks(settings, _protocol(), load_weights=False, engine=engine, **kw)}["database"]
+
+    assert database(this_node="node-a").level == "ok"  # the only live node is the one checked
+    assert database().level == "ok"  # the CLI: one live server on the file
+    with transaction(session_factory(engine)) as s:
+        s.add(node("node-b", 1))
+    shared = database(this_node="node-a")
+    assert shared.level == "error" and "1 other server" in shared.message, shared
+    assert database().level == "error"  # the CLI: two live servers on one SQLite file
+    assert database(this_node="node-c").message.count("2 other server") == 1  # a third about to start
+    engine.dispose()

@@ -21,6 +21,7 @@ COMMANDS = [
     "ida_study.commands.bots",  # ida-study bots
     "ida_study.commands.db",  # ida-study db upgrade|current|history
     "ida_study.commands.check",  # ida-study check (readiness before a real study)
+    "ida_study.commands.deploy",  # ida-study deploy nginx
 ]
 
 

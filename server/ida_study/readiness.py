@@ -43,6 +43,7 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 
 from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.liveness import live_node_names
 from ida_study.store.migrations import (
     current_revision,
     head_revision,
@@ -291,6 +292,19 @@ def database_check(url: str, *, other_nodes: int | None = None) -> Check:
 
 
 CANNOT_OPEN = "cannot open the database"
+
+
+def count_other_nodes(engine: Engine | None, this_node: str | None) -> int:
+    """How many servers besides the one checked use this database now (alive in its nodes table)."""
+    if engine is None:
+        return 0
+    try:
+        names = live_node_names(engine)
+    except SQLAlchemyError:
+        return 0  # the migrations check reports a database it cannot read
+    if this_node is not None:
+        return sum(n != this_node for n in names)
+    return max(0, len(names) - 1)
 
 
 def migrations_check(engine: Engine) -> Check:
@@ -607,11 +621,14 @@ def clock_check(engine: Engine | None, ntp: Callable[[], tuple[bool | None, str]
 def run_checks(settings: Settings, protocol: Protocol, *, seen: SeenRequest | None = None,
                https: Check | None = None, participants: int = DEFAULT_PARTICIPANTS,
                admin: tuple[str, Path | None] | None = None, load_weights: bool = True, engine: Engine | None = None,
-               other_nodes: int | None = None) -> list[Check]:
+               other_nodes: int | None = None, this_node: str | None = None) -> list[Check]:
     """Every check, in the order of the module docstring. ``https``: a ready-made https check (e.g.
     `fetch_health`'s error), else `https_check(seen)`. ``engine``: an open engine on
     ``settings.db`` (default: one made and disposed here). ``admin``: the server's (token, file it
-    is kept in), else the token serve would use. ``other_nodes``: see `database_check`."""
+    is kept in), else the token serve would use. ``other_nodes``: see `database_check`; by default
+    counted from the database's nodes table (`store.liveness`): the live nodes other than
+    ``this_node`` (the server being checked, by its ``--node`` name), or, without one (the CLI),
+    the live nodes beyond the first."""
     own = engine is None
     if own:
         engine = make_engine(settings.db)
@@ -619,6 +636,8 @@ def run_checks(settings: Settings, protocol: Protocol, *, seen: SeenRequest | No
         migrations = migrations_check(engine)
         # the disk and clock checks ask the database only when it exists and opens
         live = None if sqlite_file_missing(engine) or migrations.message.startswith(CANNOT_OPEN) else engine
+        if other_nodes is None:
+            other_nodes = count_other_nodes(live, this_node)
         return [https or https_check(seen), admin_token_check(settings, *(admin or ())),
                 database_check(settings.db, other_nodes=other_nodes), migrations,
                 weights_check(Path(settings.weights_dir), protocol, load=load_weights),

@@ -2,7 +2,7 @@
 
 A route declares what it uses (``study: Study``, ``session: DbSession``, ``hub: Hub``, ``p:
 ParticipantByToken``) instead of reading ``request.app.state``; this module is the only one that
-knows where `app/main.py` keeps them (``app.state.study``, ``.engine``, ``.hub``). None of these
+knows where `app/main.py` keeps them (``app.state.study``, ``.engine``, ``.hub``, ``.nodes``). None of these
 parameters appears in the OpenAPI schema (they are not taken from the request), apart from the
 ``token`` path parameter of `participant_by_token`, which is the route's own.
 """
@@ -19,6 +19,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from ida_study.app.game.hub import GameHub
+from ida_study.app.nodes import NodeRegistry
 from ida_study.store.db import begin_write, session_factory
 from ida_study.store.models import Participant
 from ida_study.study.setup import StudyContext
@@ -46,6 +47,12 @@ def optional_hub(conn: HTTPConnection) -> GameHub | None:
     return getattr(conn.app.state, "hub", None)
 
 
+def this_node(conn: HTTPConnection) -> NodeRegistry | None:
+    """This server's node among those sharing the database (app/nodes.py); None before the
+    lifespan registered it, or for an app without the game."""
+    return getattr(conn.app.state, "nodes", None)
+
+
 def get_session(engine: Annotated[Engine, Depends(get_engine)]) -> Iterator[Session]:
     """A database session for the request, closed after it (the route commits what it changes)."""
     with session_factory(engine)() as session:
@@ -55,6 +62,7 @@ def get_session(engine: Annotated[Engine, Depends(get_engine)]) -> Iterator[Sess
 Study = Annotated[StudyContext, Depends(get_study)]
 Hub = Annotated[GameHub, Depends(get_hub)]
 OptionalHub = Annotated[GameHub | None, Depends(optional_hub)]
+ThisNode = Annotated[NodeRegistry | None, Depends(this_node)]
 DbSession = Annotated[Session, Depends(get_session)]
 
 

@@ -21,6 +21,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--db", help="SQLAlchemy database URL (default: sqlite:///ida_study.db in the working directory)")
     p.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default 8000)")
+    p.add_argument("--node", help="this server's name among the servers sharing the database (default "
+                   "<host name>:<port>; IDA_STUDY_NODE); docs/deploy.md")
+    p.add_argument("--heartbeat", type=float, metavar="SECONDS",
+                   help="how often this node writes its heartbeat (default 2; stale after 3 missed)")
     p.add_argument("--weights", type=Path, help="folder with expert.pt and copilot.pt (default: the shipped weights)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     p.add_argument("--production", action="store_true", help="run the readiness check (`ida-study check`) first and "
@@ -35,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     from ida_study.study.protocol import ProtocolError, load_protocol
 
     overrides = {k: v for k, v in dict(protocol=args.protocol, db=args.db, host=args.host, port=args.port,
-                                       weights_dir=args.weights).items() if v is not None}
+                                       weights_dir=args.weights, node=args.node,
+                                       heartbeat_s=args.heartbeat).items() if v is not None}
     settings = Settings(**overrides)
     try:
         protocol, _text, _digest = load_protocol(settings.protocol)
@@ -68,9 +73,10 @@ def production_ready(settings, protocol) -> bool:
     The https check can only be made from a request through the proxy: here it is a warning until
     `ida-study check --url` or the dashboard's panel makes it."""
     # loaded when this command runs: cli.py imports every command module to build its parser
+    from ida_study.app.nodes import default_node_name
     from ida_study.readiness import exit_code, render, run_checks
 
-    checks = run_checks(settings, protocol)
+    checks = run_checks(settings, protocol, this_node=settings.node or default_node_name(settings.port))
     print("readiness check (--production):\n" + render(checks), flush=True)
     if exit_code(checks) < 2:
         return True
@@ -88,6 +94,7 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
 
     # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
+    from ida_study.app.nodes import NodeError, NodeRegistry, default_node_name
     from ida_study.store.migrations import SchemaError
     from ida_study.study.setup import startup_message
 
@@ -97,12 +104,20 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     except SchemaError as exc:
         print(f"ida-study serve: cannot use the database {shown}: {exc}", file=sys.stderr)
         return 2
+    node = settings.node or default_node_name(settings.port)
+    try:  # what the start would refuse (the name of a live server, another salt), said plainly now
+        NodeRegistry(app.state.engine, node, settings.port, settings.heartbeat_s, salt=app.state.study.salt).check()
+    except NodeError as exc:
+        print(f"ida-study serve: cannot join the database's servers: {exc}", file=sys.stderr)
+        return 2
     host_for_url = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     base = f"http://{host_for_url}:{settings.port}"
     print(startup_message(app.state.study, base), flush=True)
     print(f"admin sign-in: open {base}/admin and enter the admin token (scripts: header "
           "'Authorization: Bearer <token>')", flush=True)
     print(app.state.schema.describe(shown).replace("database ", "database: ", 1), flush=True)
+    print(f"node: {node} (heartbeat every {settings.heartbeat_s:g} s; "
+          "several servers on one PostgreSQL database: docs/deploy.md)", flush=True)
     n = settings.inference_workers
     where = (f"{n} worker process{'es' if n > 1 else ''}" if settings.inference == "process"
              else "the server process")

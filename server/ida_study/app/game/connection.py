@@ -46,6 +46,7 @@ from ida_study.app.game.session import (
     record_stall,
 )
 from ida_study.app.game.writer import GameWriter
+from ida_study.app.nodes import NodeRegistry
 from ida_study.store.models import Block, Participant
 from ida_study.study.blockspec import BlockSpec
 
@@ -157,6 +158,8 @@ class ConnectionHandler:
         self.writer: GameWriter = scheduler.writer
         self.blocks = blocks
         self.outcome_s = outcome_s
+        # Several servers on one database (app/nodes.py): this node, which owns the rows it opens.
+        self.nodes: NodeRegistry | None = None
 
     @property
     def clients(self) -> dict[int, Client]:
@@ -169,6 +172,12 @@ class ConnectionHandler:
             client.outbox.close(code, reason)
             self._detach(client, "server shut down")
 
+    def drop_all(self, reason: str) -> None:
+        """Close every connection (each open episode stored as aborted); the clients reconnect."""
+        for client in list(self.clients.values()):
+            client.outbox.close(CLOSE_ERROR, reason[:120])
+            self._detach(client, reason)
+
     async def serve(self, ws: WebSocket, token: str) -> None:
         """Run one participant connection, from accept to close."""
         await ws.accept()
@@ -176,11 +185,19 @@ class ConnectionHandler:
         if looked_up is None:
             return
         participant_id, spec = looked_up
+        if self.nodes is not None and participant_id not in self.clients:
+            holder = await self.nodes.take_over(participant_id, self.writer)  # another node's games
+            if holder is not None:
+                await self._refuse(ws, CLOSE_REPLACED, "replaced",
+                                   f"this study's game is open in another tab or window (on server {holder})")
+                return
+        node_id = self.nodes.id if self.nodes is not None else None
         old = self.clients.get(participant_id)
         if old is not None:  # a second tab or a reconnect before the old socket noticed the drop
             old.outbox.close(CLOSE_REPLACED, "replaced by a newer connection")
             self._detach(old, "replaced by a newer connection")
-        connection_id = await self.writer.call(open_connection(participant_id, ws.headers.get("user-agent")))
+        connection_id = await self.writer.call(open_connection(participant_id, ws.headers.get("user-agent"),
+                                                               node_id))
         block_id, completed, aborted = await self.writer.call(open_block(participant_id, spec))
         if participant_id in self.clients:  # yet another connection arrived while we waited
             await ws.close(CLOSE_REPLACED, "replaced by a newer connection")
@@ -196,6 +213,7 @@ class ConnectionHandler:
 
         session = GameSession(participant_id, spec, block_id, completed, self.writer, outbox.send, finish,
                               outcome_s=self.outcome_s)
+        session.node_id = node_id
         client = Client(session, outbox, connection_id, self._fail)
         self.scheduler.attach(client)
         sender = asyncio.get_running_loop().create_task(outbox.run())

@@ -23,6 +23,7 @@ from ida_study.app.game.connection import BlockSource, Client, ConnectionHandler
 from ida_study.app.game.scheduler import TickScheduler, TickStats
 from ida_study.app.game.sim import Simulation
 from ida_study.app.game.writer import GameWriter
+from ida_study.app.nodes import NodeRegistry
 from ida_study.store.models import Participant
 from ida_study.study import journey
 from ida_study.study.blockspec import BlockSpec
@@ -69,6 +70,24 @@ class GameHub:
     @property
     def clients(self) -> dict[int, Client]:
         return self.connections.clients
+
+    @property
+    def lanes(self) -> int:
+        return self.scheduler.lanes
+
+    @property
+    def nodes(self) -> NodeRegistry | None:
+        """This server's node (app/nodes.py) when several may share the database; the connections
+        stamp their rows with it and take a stale node's participants over."""
+        return self.connections.nodes
+
+    @nodes.setter
+    def nodes(self, registry: NodeRegistry | None) -> None:
+        self.connections.nodes = registry
+
+    def drop_all(self, reason: str) -> None:
+        """Close every connection (open episodes stored as aborted); the participants reconnect."""
+        self.connections.drop_all(reason)
 
     def start(self) -> None:
         self.scheduler.start()

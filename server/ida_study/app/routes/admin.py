@@ -8,7 +8,8 @@ dashboard session (a random id; `AdminSession` keeps its hash and expiry). Missi
     GET  /admin/login                             the sign-in form (a token in the URL signs nobody in)
     POST /admin/login                             form field token → new session cookie → /admin
     POST /admin/logout                            revokes the session
-    GET  /api/admin/overview                      protocol, versions, links, per-order counts, participants
+    GET  /api/admin/overview                      protocol, versions, links, per-order counts, participants, nodes
+    GET  /api/admin/nodes                         every server node on the database: alive/stale, heartbeat, health
     GET  /api/admin/participants/{id}             one participant's transitions, blocks, episodes, answers
     GET  /api/admin/versions/{id}                 one protocol version's full text
     POST /api/admin/participants/{id}/exclude     {"reason": "..."}
@@ -43,9 +44,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import delete, func, select, update
 from starlette.background import BackgroundTask
 
-from ida_study.app.deps import DbSession, OptionalHub, Study
+from ida_study.app.deps import DbSession, OptionalHub, Study, ThisNode
 from ida_study.app.game.hub import game_writes_settled
 from ida_study.app.http import AUTH_ERRORS, RowId, get_row
+from ida_study.app.nodes import nodes_view, participants_on_nodes
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import ExportOptions, export_zip
 from ida_study.quality import participant_quality
@@ -294,7 +296,7 @@ def participant_flags(session, participants: list[Participant]) -> dict[int, lis
 
 
 @router.get("/api/admin/overview", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
-def overview(request: Request, study: Study) -> JSONResponse:
+def overview(request: Request, study: Study, node: ThisNode) -> JSONResponse:
     """Everything the dashboard shows, in one poll."""
     base = str(request.base_url).rstrip("/")
     now = datetime.now(UTC)
@@ -327,6 +329,10 @@ def overview(request: Request, study: Study) -> JSONResponse:
                    for cid, link in previews.items() if cid is None or cid in {c.id for c in protocol.conditions}]
         participants = _participant_rows(session, study, now)
         fill = order_fill(session, protocol, study.settings.stale_after_s, now)
+        nodes = nodes_view(session)
+        on_node = participants_on_nodes(session)
+        for row in participants:
+            row["node"] = on_node.get(row["id"])  # the server node running their game now, if any
     label = {c.id: c.label for c in protocol.conditions}
     orders = [
         {"order_index": i, "conditions": order, "labels": [label[c] for c in order],
@@ -353,7 +359,17 @@ def overview(request: Request, study: Study) -> JSONResponse:
         "participants": participants,
         "status_counts": dict(status_counts),
         "stale_after_s": study.settings.stale_after_s,
+        "nodes": nodes,
+        "this_node": node.name if node is not None else None,
     }, headers={"Cache-Control": "no-store"})
+
+
+@router.get("/api/admin/nodes", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS)
+def nodes(session: DbSession, node: ThisNode) -> JSONResponse:
+    """Every server node sharing the database (any node answers for all): name, host, port, pid,
+    status (alive / stale / stopped), heartbeat age, participants connected to it, its game health."""
+    return JSONResponse({"this_node": node.name if node is not None else None, "nodes": nodes_view(session)},
+                        headers={"Cache-Control": "no-store"})
 
 
 @router.get("/api/admin/participants/{participant_id}", dependencies=[Depends(require_admin)],

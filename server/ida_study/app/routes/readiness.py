@@ -11,7 +11,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel
 
-from ida_study.app.deps import Study
+from ida_study.app.deps import Study, ThisNode
 from ida_study.app.http import AUTH_ERRORS
 from ida_study.app.routes.admin import require_admin
 from ida_study.readiness import DEFAULT_PARTICIPANTS, SeenRequest, exit_code, run_checks
@@ -55,12 +55,12 @@ def health(request: Request) -> HealthOut:
 
 @router.get("/api/admin/readiness", dependencies=[Depends(require_admin)], responses=AUTH_ERRORS,
             response_model=ReadinessOut)
-def readiness(request: Request, study: Study,
+def readiness(request: Request, study: Study, node: ThisNode,
               participants: int = Query(DEFAULT_PARTICIPANTS, ge=1, le=1_000_000)) -> ReadinessOut:
     # The weights were loaded (or found missing) when the server started: presence is checked here,
     # not a second load of every network in a request of the running server.
     checks = run_checks(study.settings, study.protocol, seen=seen_request(request, "this dashboard request"),
                         participants=participants, admin=(study.admin_token, study.admin_token_file), load_weights=False,
-                        engine=study.engine)
+                        engine=study.engine, this_node=node.name if node is not None else None)
     return ReadinessOut(checks=[CheckOut(**c.as_dict()) for c in checks], exit_code=exit_code(checks),
                         participants=participants)
