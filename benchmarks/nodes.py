@@ -32,12 +32,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import httpx
-import yaml
 from sqlalchemy import create_engine, text
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tests"))  # pg_support: the suite's private PostgreSQL cluster
+sys.path.insert(0, str(REPO / "tests"))  # pg_support: the suite's private PostgreSQL cluster; live_support
 from ida_study.commands.deploy import render_nginx  # noqa: E402
+from live_support import pilot_protocol  # noqa: E402
 from pg_support import private_cluster  # noqa: E402
 
 TOKEN = "nodes-benchmark-admin-token-0123456789"
@@ -63,18 +63,8 @@ def _wait_port(port: int, proc: subprocess.Popen, what: str, timeout: float = 18
 
 
 def _protocol(folder: Path, sps: int, step_limit: int) -> Path:
-    doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
-    doc.update(steps_per_second=sps, step_limit=step_limit, countdown_s=0.0, episodes_per_block=2)
-    for cond in doc["conditions"]:
-        cond["mode"] = "pilot"
-        cond.pop("gamma", None)
-    for page in doc["flow"]:
-        page.pop("min_seconds", None)
-        if page["kind"] == "practice" and "episodes" in page:
-            page["episodes"] = 1
-    path = folder / "nodes-benchmark.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return pilot_protocol(folder, no_waits=True, name="nodes-benchmark.yaml", steps_per_second=sps,
+                          step_limit=step_limit, episodes_per_block=2)
 
 
 def _env() -> dict:

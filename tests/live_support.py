@@ -26,17 +26,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def pilot_protocol(tmp_path: Path, practice_episodes: int | None = None, **changes) -> Path:
+def pilot_protocol(tmp_path: Path, practice_episodes: int | None = None, *, no_waits: bool = False,
+                   name: str = "live.yaml", **changes) -> Path:
     """demo.yaml with pilot-mode conditions (no copilot inference: the tests are about the server),
-    ``practice_episodes`` in its flow's practice page and top-level ``changes``."""
+    ``practice_episodes`` in its flow's practice page and top-level ``changes`` (e.g.
+    ``steps_per_second``, ``step_limit``, ``episodes_per_block``). ``no_waits``: no page's
+    ``min_seconds``, no countdown and one practice episode, for bots that should finish fast."""
     doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
     for cond in doc["conditions"]:
         cond["mode"] = "pilot"
         cond.pop("gamma", None)
+    if no_waits:
+        doc["countdown_s"] = 0.0
+        for page in doc["flow"]:
+            page.pop("min_seconds", None)
+        practice_episodes = 1 if practice_episodes is None else practice_episodes
     if practice_episodes is not None:
         next(p for p in doc["flow"] if p["kind"] == "practice")["episodes"] = practice_episodes
     doc.update(changes)
-    path = tmp_path / "live.yaml"
+    path = tmp_path / name
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return path
 

@@ -25,9 +25,8 @@ from pathlib import Path
 
 import httpx
 import pytest
-import yaml
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium, sign_in, wait_until
-from live_support import REPO, ServeProcess, free_port
+from live_support import REPO, ServeProcess, free_port, pilot_protocol
 
 NGINX = "/usr/sbin/nginx"
 TEMPLATE = REPO / "deploy" / "nginx-https.conf"
@@ -39,23 +38,6 @@ def _require(tool: str) -> None:
         if os.environ.get("CI"):
             pytest.fail(f"CI is set but {tool} is missing; .ci/run installs it")
         pytest.skip(f"{tool} not installed (apt-get install -y nginx openssl)")
-
-
-def fast_protocol(tmp: Path) -> Path:
-    """The demo with pilot-only conditions (no inference: this is about the proxy), short episodes,
-    one episode a block, no minimum reading times."""
-    doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
-    doc.update(steps_per_second=240, step_limit=240, countdown_s=0.0, episodes_per_block=1)
-    for cond in doc["conditions"]:
-        cond["mode"] = "pilot"
-        cond.pop("gamma", None)
-    for page in doc["flow"]:
-        page.pop("min_seconds", None)
-        if page["kind"] == "practice" and "episodes" in page:
-            page["episodes"] = 1
-    path = tmp / "proxy.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
 
 
 def self_signed(folder: Path) -> tuple[Path, Path]:
@@ -140,7 +122,8 @@ def stack(tmp_path_factory):
     _require("openssl")
     tmp = tmp_path_factory.mktemp("https")
     cert, key = self_signed(tmp)
-    server = ServeProcess(tmp, fast_protocol(tmp), env={"IDA_STUDY_ADMIN_TOKEN": ADMIN,
+    server = ServeProcess(tmp, pilot_protocol(tmp, no_waits=True, name="proxy.yaml", steps_per_second=240, step_limit=240,
+                                                     episodes_per_block=1), env={"IDA_STUDY_ADMIN_TOKEN": ADMIN,
                                                         "IDA_STUDY_INFERENCE": "thread"}).start()
     https_port, http_port = free_port(), free_port()
     nginx = Nginx(render_site({"SERVER_NAME": "127.0.0.1", "HTTPS_LISTEN": f"127.0.0.1:{https_port}",

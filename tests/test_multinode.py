@@ -24,10 +24,10 @@ from pathlib import Path
 
 import httpx
 import pytest
-import yaml
 from browser_support import CHROMIUM, CHROMIUM_ARGS, require_chromium, sign_in, wait_until
 from ida_study.commands.deploy import render_nginx
 from ida_study.store.db import make_engine
+from live_support import pilot_protocol
 from sqlalchemy import text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,22 +41,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _protocol(tmp_path: Path) -> Path:
-    """The demo, pilot-only (no weights needed), 100 steps/s, 2 s episodes, two per block."""
-    doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
-    doc.update(steps_per_second=100, step_limit=200, countdown_s=0.0, episodes_per_block=2)
-    for cond in doc["conditions"]:
-        cond["mode"] = "pilot"
-        cond.pop("gamma", None)
-    for page in doc["flow"]:
-        page.pop("min_seconds", None)
-        if page["kind"] == "practice" and "episodes" in page:
-            page["episodes"] = 1
-    path = tmp_path / "multinode.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
 
 
 def _env() -> dict:
@@ -189,7 +173,9 @@ def _serving_now(engine) -> tuple[int, int] | None:
 
 
 def test_two_nodes_behind_nginx_survive_a_node_killed_mid_episode(tmp_path, pg_url, nginx_bin):
-    protocol = _protocol(tmp_path)
+    # the demo, pilot-only (no weights needed), 100 steps/s, 2 s episodes, two per block
+    protocol = pilot_protocol(tmp_path, no_waits=True, name="multinode.yaml", steps_per_second=100, step_limit=200,
+                              episodes_per_block=2)
     nodes = [Node(tmp_path, name, pg_url, protocol) for name in ("node-a", "node-b")]  # started at once
     proxy = None
     bots = None

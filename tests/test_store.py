@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
 from ida_study.store.db import init_db, make_engine
+from live_support import pilot_protocol
 from sqlalchemy import text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -21,18 +21,8 @@ FIXTURE = Path(__file__).parent / "data" / "v0_1_0_study.db"
 
 def _fast_pilot_protocol(tmp_path: Path) -> Path:
     """The demo with pilot-only conditions (no weights needed by the server), 0.5 s episodes."""
-    doc = yaml.safe_load((REPO / "study_protocols" / "demo.yaml").read_text())
-    doc.update(steps_per_second=240, step_limit=120, countdown_s=0.0, episodes_per_block=1)
-    for cond in doc["conditions"]:
-        cond["mode"] = "pilot"
-        cond.pop("gamma", None)
-    for page in doc["flow"]:
-        page.pop("min_seconds", None)
-        if page["kind"] == "practice" and "episodes" in page:
-            page["episodes"] = 1
-    path = tmp_path / "fast_pilot.yaml"
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return path
+    return pilot_protocol(tmp_path, no_waits=True, name="fast_pilot.yaml", steps_per_second=240, step_limit=120,
+                          episodes_per_block=1)
 
 
 def _free_port() -> int:
