@@ -28,27 +28,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from ida_study.app.game.writer import EpisodeHandle, GameWriter  # noqa: E402
-from ida_study.store.db import init_db, make_engine, session_factory  # noqa: E402
-from ida_study.store.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion  # noqa: E402
+from ida_study.store.db import init_db, make_engine  # noqa: E402
+from ida_study.store.models import STEP_FIELDS  # noqa: E402
+from ida_study.store.scratch import scratch_episodes  # noqa: E402
 from pg_support import private_cluster  # noqa: E402
-
-
-def _episode(engine) -> int:
-    with session_factory(engine)() as s, s.begin():
-        v = ProtocolVersion(name="bench", version="1", content_hash="0" * 64, snapshot="name: bench")
-        s.add(v)
-        s.flush()
-        p = Participant(token="bench", protocol_version_id=v.id, order_index=0, condition_order=["c"], seed=0)
-        s.add(p)
-        s.flush()
-        b = Block(participant_id=p.id, kind="test", index=0, condition_id="c", label="A", n_episodes=1)
-        s.add(b)
-        s.flush()
-        e = Episode(participant_id=p.id, block_id=b.id, index_in_block=0, condition_id="c", mode="ida", seed=0,
-                    pad_x=0.0)
-        s.add(e)
-        s.flush()
-        return e.id
 
 
 def _row(t: int) -> dict:
@@ -61,7 +44,7 @@ def run_one(label: str, url: str, rows: int, batch: int, core: bool = False) -> 
     engine = make_engine(url)
     init_db(engine)
     handle = EpisodeHandle()
-    handle.id = _episode(engine)
+    handle.id = scratch_episodes(engine, "bench")[0]
     writer = GameWriter(engine, flush_s=0.5)
     if core:  # Core's insert (insertmanyvalues on psycopg), for comparison
         writer._insert.copy_sql = None

@@ -15,8 +15,8 @@ import httpx
 import pytest
 from ida_study.app.game.connection import OUTBOX_FRAME_LIMIT
 from ida_study.app.game.recovery import UNCLEAN_STOP
+from ida_study.store.db import as_utc
 from ida_study.store.models import Connection, Episode, Participant, Step
-from ida_study.study.assignment import as_utc
 from live_support import AUTH, ServeProcess, alive, pilot_protocol
 from sqlalchemy import create_engine, func, select
 from sqlalchemy.orm import Session

@@ -42,7 +42,7 @@ from sqlalchemy import text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import SQLAlchemyError
 
-from ida_study.store.db import init_db, make_engine, session_factory
+from ida_study.store.db import init_db, make_engine
 from ida_study.store.liveness import live_node_names
 from ida_study.store.migrations import (
     current_revision,
@@ -50,7 +50,8 @@ from ida_study.store.migrations import (
     history,
     sqlite_file_missing,
 )
-from ida_study.store.models import STEP_FIELDS, Block, Episode, Participant, ProtocolVersion, Step
+from ida_study.store.models import STEP_FIELDS, Step
+from ida_study.store.scratch import scratch_episodes
 from ida_study.store.settings import Settings
 from ida_study.study.flow import PracticePage
 from ida_study.study.protocol import Protocol
@@ -475,23 +476,7 @@ def measure_step_row_bytes(url: str, rows: int = 20_000, seed: int = 0) -> float
 
     engine = make_engine(url)
     init_db(engine)
-    with session_factory(engine)() as s, s.begin():
-        v = ProtocolVersion(name="measure", version="1", content_hash="0" * 64, snapshot="name: measure")
-        s.add(v)
-        s.flush()
-        p = Participant(token="measure", protocol_version_id=v.id, order_index=0, condition_order=["c"], seed=0)
-        s.add(p)
-        s.flush()
-        b = Block(participant_id=p.id, kind="test", index=0, condition_id="c", label="A", n_episodes=1)
-        s.add(b)
-        s.flush()
-        episode_ids = []
-        for i in range(rows // 200 + 1):
-            e = Episode(participant_id=p.id, block_id=b.id, index_in_block=i, condition_id="c", mode="ida", seed=i,
-                        pad_x=0.0)
-            s.add(e)
-            s.flush()
-            episode_ids.append(e.id)
+    episode_ids = scratch_episodes(engine, "measure", rows // 200 + 1)
     size0 = _db_bytes(engine)
     rng = np.random.default_rng(seed)
     env = GoalLunarLander()

@@ -24,7 +24,7 @@ from ida_study.app.game.connection import BlockSource
 from ida_study.app.game.hub import GameHub
 from ida_study.app.game.sim import Simulation, ThreadSimulator, open_simulator_process
 from ida_study.app.game.writer import GameWriter
-from ida_study.app.nodes import NodeRegistry, cancel, default_node_name
+from ida_study.app.nodes import NodeRegistry, cancel
 from ida_study.app.routes import admin, game, participant, readiness
 from ida_study.control import Controller, load_controller
 from ida_study.store.db import init_db, make_engine
@@ -103,7 +103,7 @@ def create_app(
     async def lifespan(app: FastAPI):
         torch.set_num_threads(settings.torch_threads)  # inference runs in the tick; leave cores to I/O
         study_ctx = getattr(app.state, "study", None)
-        nodes = NodeRegistry(engine, settings.node or default_node_name(settings.port), settings.port,
+        nodes = NodeRegistry(engine, settings.node_name, settings.port,
                              settings.heartbeat_s, salt=study_ctx.salt if study_ctx is not None else None)
         nodes.register()  # NodeError: the name is a live server's, or the salt differs from the others'
         app.state.nodes = nodes

@@ -39,10 +39,9 @@ from sqlalchemy.orm import Session
 
 from ida_study.app.game.recovery import Recovered, close_rows, recover
 from ida_study.app.game.writer import GameWriter
-from ida_study.store.db import begin_write, session_factory, transaction
+from ida_study.store.db import as_utc, begin_write, session_factory, transaction
 from ida_study.store.liveness import STALE_AFTER_BEATS, db_now, is_alive, node_status, stale_window
 from ida_study.store.models import Connection, Episode, Node, Participant
-from ida_study.study.assignment import as_utc
 
 
 class GameView(Protocol):
@@ -81,10 +80,6 @@ def _pid_running(pid: int) -> bool:
     except PermissionError:
         return True
     return True
-
-
-def default_node_name(port: int) -> str:
-    return f"{socket.gethostname()}:{port}"
 
 
 def taken_over_reason(dead: str, by: str) -> str:

@@ -73,10 +73,9 @@ def production_ready(settings, protocol) -> bool:
     The https check can only be made from a request through the proxy: here it is a warning until
     `ida-study check --url` or the dashboard's panel makes it."""
     # loaded when this command runs: cli.py imports every command module to build its parser
-    from ida_study.app.nodes import default_node_name
     from ida_study.readiness import exit_code, render, run_checks
 
-    checks = run_checks(settings, protocol, this_node=settings.node or default_node_name(settings.port))
+    checks = run_checks(settings, protocol, this_node=settings.node_name)
     print("readiness check (--production):\n" + render(checks), flush=True)
     if exit_code(checks) < 2:
         return True
@@ -94,7 +93,7 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
 
     # loaded when this command runs: cli.py imports every command module to build its parser
     from ida_study.app.main import UVICORN_WS_OPTIONS, create_app
-    from ida_study.app.nodes import NodeError, NodeRegistry, default_node_name
+    from ida_study.app.nodes import NodeError, NodeRegistry
     from ida_study.store.migrations import SchemaError
     from ida_study.study.setup import startup_message
 
@@ -104,7 +103,7 @@ def _serve(args: argparse.Namespace, settings, sim) -> int:
     except SchemaError as exc:
         print(f"ida-study serve: cannot use the database {shown}: {exc}", file=sys.stderr)
         return 2
-    node = settings.node or default_node_name(settings.port)
+    node = settings.node_name
     try:  # what the start would refuse (the name of a live server, another salt), said plainly now
         NodeRegistry(app.state.engine, node, settings.port, settings.heartbeat_s, salt=app.state.study.salt).check()
     except NodeError as exc:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import UTC, datetime
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine
@@ -73,3 +74,8 @@ def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session that commits on success and rolls back on error."""
     with factory() as session, session.begin():
         yield session
+
+
+def as_utc(ts: datetime) -> datetime:
+    """``ts`` as an aware UTC datetime (SQLite hands back naive datetimes even for timezone-aware columns)."""
+    return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)

@@ -14,19 +14,16 @@ from sqlalchemy import func, inspect, select
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from ida_study.store.db import as_utc
 from ida_study.store.models import Node
 
 STALE_AFTER_BEATS = 3  # a node whose heartbeat is older than this many of its intervals is stale
 
 
-def _utc(ts: datetime) -> datetime:
-    return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)  # SQLite hands back naive datetimes
-
-
 def db_now(session: Session) -> datetime:
     """Now by the database's clock on PostgreSQL (one clock for every node), else this machine's."""
     if session.get_bind().dialect.name == "postgresql":
-        return _utc(session.scalar(select(func.clock_timestamp())))
+        return as_utc(session.scalar(select(func.clock_timestamp())))
     return datetime.now(UTC)
 
 
@@ -36,7 +33,7 @@ def stale_window(node: Node) -> timedelta:
 
 def is_alive(node: Node, now: datetime) -> bool:
     """Not stopped, and heard from within its stale window."""
-    return node.stopped_at is None and now - _utc(node.heartbeat_at) <= stale_window(node)
+    return node.stopped_at is None and now - as_utc(node.heartbeat_at) <= stale_window(node)
 
 
 def node_status(node: Node, now: datetime) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 from typing import Literal
 
@@ -42,3 +43,8 @@ class Settings(BaseSettings):
     # for 3 intervals is stale, and the others close its open games (as aborted) and take them over.
     node: str | None = Field(default=None, min_length=1, max_length=200)
     heartbeat_s: float = Field(default=2.0, gt=0, le=300)
+
+    @property
+    def node_name(self) -> str:
+        """This server's node name: ``node``, else ``<host name>:<port>``."""
+        return self.node or f"{socket.gethostname()}:{self.port}"

@@ -22,6 +22,7 @@ from datetime import UTC, datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from ida_study.store.db import as_utc
 from ida_study.store.models import Connection, Participant, ProtocolVersion
 from ida_study.study.counterbalance import block_sequence, order_table
 from ida_study.study.journey import mark_abandoned
@@ -40,11 +41,6 @@ def least_filled(counts: Sequence[int]) -> int:
     if not counts:
         raise ValueError("the order table is empty")
     return min(range(len(counts)), key=lambda i: (counts[i], i))
-
-
-def as_utc(ts: datetime) -> datetime:
-    """``ts`` as an aware UTC datetime (SQLite hands back naive datetimes even for timezone-aware columns)."""
-    return ts if ts.tzinfo is not None else ts.replace(tzinfo=UTC)
 
 
 

@@ -26,9 +26,8 @@ from sqlalchemy import Integer, cast, func, or_, select, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
-from ida_study.store.db import session_factory, transaction
+from ida_study.store.db import as_utc, session_factory, transaction
 from ida_study.store.models import Connection, Episode, Step
-from ida_study.study.assignment import as_utc
 
 log = logging.getLogger("ida_study.recovery")
 

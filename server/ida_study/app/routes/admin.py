@@ -51,6 +51,7 @@ from ida_study.app.nodes import nodes_view, participants_on_nodes
 from ida_study.app.routes.errors import ErrorOut, http_status
 from ida_study.export import ExportOptions, export_zip
 from ida_study.quality import participant_quality
+from ida_study.store.db import as_utc
 from ida_study.store.models import (
     AdminSession,
     Answer,
@@ -62,7 +63,7 @@ from ida_study.store.models import (
     Transition,
 )
 from ida_study.study import journey
-from ida_study.study.assignment import Presence, as_utc, order_fill
+from ida_study.study.assignment import Presence, order_fill
 from ida_study.study.counterbalance import order_table
 from ida_study.study.links import create_single_links, link_path, open_link_for, preview_links_for
 from ida_study.study.privacy import delete_participant_data
